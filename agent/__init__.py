@@ -1,0 +1,1 @@
+"""The edge agent: recordings, revolution framing, the simulator, and the gRPC client."""

@@ -1,0 +1,122 @@
+"""The ``cepstrum`` baseline: synchronous cepstrum peaks of the two shafts.
+
+The real cepstrum c = IFFT(log |FFT(y)|) of an angularly sampled signal shows a
+peak at the quefrency of each shaft's rotation period: ``samples_per_rev`` for
+the shaft carrying the encoder (the pinion), ``samples_per_rev · z_wheel /
+z_pinion`` for the wheel. A tooth fault on one gear lifts that gear's peak; the
+paper's cepstral residual is the difference of the two peak amplitudes.
+
+The wheel's period is longer than one pinion revolution, so the cepstrum is
+taken over a sliding window of the last ``window_revolutions`` revolutions;
+each revolution is scored by the window that ends with it. The window's
+history is part of the saved state.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from gearwatch.plugins.base import DirectScoreDetector, Scores
+from gearwatch.plugins.detector import Block, StateError
+from gearwatch.plugins.state_codec import decode_array, encode_array
+from numpy.lib.stride_tricks import sliding_window_view
+from numpy.typing import NDArray
+
+__all__ = ["CepstrumDetector", "real_cepstrum"]
+
+_SEARCH = 2
+"""Half-width (samples) of the search for a peak around its nominal quefrency."""
+
+
+def real_cepstrum(windows: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Real cepstrum of each row: IFFT(log |FFT(row)|), with a floor against log(0)."""
+    spectrum = np.abs(np.fft.rfft(windows, axis=1))
+    floor = 1e-12 * np.maximum(spectrum.max(axis=1, keepdims=True), 1e-300)
+    return np.fft.irfft(np.log(np.maximum(spectrum, floor)), n=windows.shape[1], axis=1)
+
+
+class CepstrumDetector(DirectScoreDetector):
+    """|pinion peak − wheel peak| of the synchronous cepstrum against S_d.
+
+    Parameters
+    ----------
+    pinion_teeth, wheel_teeth : int
+        Teeth on the gear of the encoder shaft and on its mate (the paper's
+        bench: 20 and 21).
+    window_revolutions : int
+        Revolutions per cepstrum window; must cover the wheel's period plus one
+        revolution.
+    fm : float or None
+        Fixed f_m (≥ 1) or ``None`` for max/mean of the learning scores.
+    """
+
+    kind = "cepstrum"
+
+    def __init__(
+        self,
+        *,
+        pinion_teeth: int = 20,
+        wheel_teeth: int = 21,
+        window_revolutions: int = 4,
+        fm: float | None = None,
+    ) -> None:
+        super().__init__(fm=fm)
+        for name, value in (("pinion_teeth", pinion_teeth), ("wheel_teeth", wheel_teeth)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        needed = math.ceil(wheel_teeth / pinion_teeth) + 1
+        if (
+            isinstance(window_revolutions, bool)
+            or not isinstance(window_revolutions, int)
+            or window_revolutions < needed
+        ):
+            raise ValueError(
+                f"window_revolutions must be an integer >= {needed} to hold the wheel's "
+                f"period ({wheel_teeth}/{pinion_teeth} revolutions), got {window_revolutions!r}"
+            )
+        self.pinion_teeth = pinion_teeth
+        self.wheel_teeth = wheel_teeth
+        self.window_revolutions = window_revolutions
+        self._history: NDArray[np.float64] | None = None
+
+    def _score(self, block: Block) -> Scores:
+        rows, spr = block.shape
+        history = self._history if self._history is not None else np.zeros((0, spr))
+        stacked = np.concatenate([history, block])
+        w = self.window_revolutions
+        scores = np.full(rows, np.nan)
+        pinion = np.full(rows, np.nan)
+        wheel = np.full(rows, np.nan)
+        if stacked.shape[0] >= w:
+            flat = stacked.ravel()
+            windows = sliding_window_view(flat, w * spr)[::spr]
+            cepstra = real_cepstrum(windows)
+            first = rows - windows.shape[0]
+            pinion[first:] = self._peak(cepstra, spr)
+            wheel[first:] = self._peak(cepstra, spr * self.wheel_teeth / self.pinion_teeth)
+            scores[first:] = np.abs(pinion[first:] - wheel[first:])
+        self._history = stacked[-(w - 1) :].copy()
+        return scores, {"pinion_peak": pinion, "wheel_peak": wheel}
+
+    @staticmethod
+    def _peak(cepstra: NDArray[np.float64], quefrency: float) -> NDArray[np.float64]:
+        centre = round(quefrency)
+        lo, hi = max(centre - _SEARCH, 1), min(centre + _SEARCH + 1, cepstra.shape[1] // 2)
+        return np.asarray(cepstra[:, lo:hi].max(axis=1), dtype=np.float64)
+
+    def _save_scorer(self) -> dict[str, Any]:
+        if self._history is None:
+            return {}
+        return {"history": encode_array(self._history, "float64")}
+
+    def _restore_scorer(self, scorer: Mapping[str, Any]) -> None:
+        if "history" not in scorer:
+            self._history = None
+            return
+        history = decode_array(scorer["history"])
+        if history.ndim != 2 or history.shape[0] > self.window_revolutions - 1:
+            raise StateError(f"cepstrum: window history has shape {history.shape}")
+        self._history = history

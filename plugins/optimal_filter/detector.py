@@ -1,0 +1,154 @@
+"""The ``optimal_filter`` detector: AR model, steady-state Kalman residual, C_dd.
+
+Learning keeps the healthy revolutions (as float32, the precision they travel
+in). When learning ends, the AR(n) model is identified on all of them, the
+converged Kalman filter is built, and the learning revolutions are filtered to
+give their σ_r² (the variance of the residual over one revolution), from
+which S_d = max · f_m. Monitoring filters each block with the filter state
+carried over, so successive blocks form one continuous signal.
+
+With ``relative=True`` the score is σ_r² divided by the variance of the same
+revolution's signal: a slow change of gain (a warming lubricant, a re-mounted
+sensor) scales both alike and cancels, while a fault adds residual energy the
+model cannot predict. σ_r² itself is always reported as ``residual_variance``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from gearwatch.plugins.base import Scores, ThresholdedDetector
+from gearwatch.plugins.detector import Block, StateError
+from gearwatch.plugins.optimal_filter.identification import ARModel, identify_ar
+from gearwatch.plugins.optimal_filter.kalman import SteadyStateResidualFilter, companion_form
+from gearwatch.plugins.state_codec import decode_array, decode_vector, encode_array
+from numpy.typing import NDArray
+
+__all__ = ["OptimalFilterDetector"]
+
+
+class OptimalFilterDetector(ThresholdedDetector):
+    """The paper's detector: σ_r² of the optimal-filter residual against S_d.
+
+    Parameters
+    ----------
+    order : int
+        AR model order n (the paper uses 2).
+    measurement_noise : float or None
+        Measurement noise variance R of the Kalman filter, in squared signal
+        units. ``None`` uses ``measurement_noise_ratio · σᵥ²``.
+    measurement_noise_ratio : float
+        R relative to the identified innovation variance σᵥ², used when
+        ``measurement_noise`` is ``None`` (scale-free, so one default fits
+        every sensor).
+    relative : bool
+        Score σ_r² relative to the revolution's own signal variance.
+    fm : float or None
+        Fixed f_m (≥ 1) or ``None`` for max/mean of the learning scores.
+    """
+
+    kind = "optimal_filter"
+    state_version = 1
+
+    def __init__(
+        self,
+        *,
+        order: int = 2,
+        measurement_noise: float | None = None,
+        measurement_noise_ratio: float = 1.0,
+        relative: bool = False,
+        fm: float | None = None,
+    ) -> None:
+        super().__init__(fm=fm)
+        if isinstance(order, bool) or not isinstance(order, int) or not 1 <= order <= 64:
+            raise ValueError(f"order must be an integer from 1 to 64, got {order!r}")
+        if measurement_noise is not None and not (
+            math.isfinite(measurement_noise) and measurement_noise > 0
+        ):
+            raise ValueError(f"measurement_noise must be positive, got {measurement_noise!r}")
+        if not (math.isfinite(measurement_noise_ratio) and measurement_noise_ratio > 0):
+            raise ValueError(
+                f"measurement_noise_ratio must be positive, got {measurement_noise_ratio!r}"
+            )
+        if not isinstance(relative, bool):
+            raise ValueError(f"relative must be true or false, got {relative!r}")
+        self.order = order
+        self.measurement_noise = measurement_noise
+        self.measurement_noise_ratio = measurement_noise_ratio
+        self.relative = relative
+        self._learning: list[NDArray[np.float32]] = []
+        self.model_: ARModel | None = None
+        self._filter: SteadyStateResidualFilter | None = None
+
+    # -- hooks -------------------------------------------------------------------
+
+    def _learn(self, block: Block) -> None:
+        self._learning.append(block.astype(np.float32))
+
+    def _fit(self) -> Scores:
+        learning = np.concatenate(self._learning).astype(np.float64)
+        model = identify_ar(learning.ravel(), self.order)
+        self._install(model, np.zeros(self.order))
+        self._learning = []
+        return self._score(learning)
+
+    def _score(self, block: Block) -> Scores:
+        assert self.model_ is not None and self._filter is not None
+        centred = block - self.model_.mean
+        residual = self._filter(centred.ravel()).reshape(block.shape)
+        residual_variance = residual.var(axis=1)
+        if not self.relative:
+            return residual_variance, {"residual_variance": residual_variance}
+        signal_variance = centred.var(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            score = np.where(signal_variance > 0, residual_variance / signal_variance, 0.0)
+        return score, {"residual_variance": residual_variance}
+
+    def _install(self, model: ARModel, zi: NDArray[np.float64]) -> None:
+        noise = self.measurement_noise
+        if noise is None:
+            noise = self.measurement_noise_ratio * model.sigma_v2
+        self.model_ = model
+        self._filter = SteadyStateResidualFilter(companion_form(model.a, model.sigma_v2, noise))
+        self._filter.zi = zi.copy()
+
+    def _save_model(self) -> dict[str, Any]:
+        if self.model_ is None or self._filter is None:
+            learning = (
+                np.concatenate(self._learning)
+                if self._learning
+                else np.zeros((0, self.samples_per_rev or 0))
+            )
+            return {"learning": encode_array(learning, "float32")}
+        return {
+            "order": self.order,
+            "ar_coefficients": self.model_.a.tolist(),
+            "innovation_variance": self.model_.sigma_v2,
+            "mean": self.model_.mean,
+            "filter_state": self._filter.zi.tolist(),
+        }
+
+    def _restore_model(self, model: Mapping[str, Any]) -> None:
+        if "learning" in model:
+            learning = decode_array(model["learning"])
+            self._learning = [learning.astype(np.float32)] if learning.shape[0] else []
+            self.model_ = None
+            self._filter = None
+            return
+        try:
+            if int(model["order"]) != self.order:
+                raise StateError(
+                    f"optimal_filter: state has order {model['order']}, configured {self.order}"
+                )
+            a = decode_vector(model["ar_coefficients"], self.order)
+            zi = decode_vector(model["filter_state"], self.order)
+            ar = ARModel(
+                a=a, sigma_v2=float(model["innovation_variance"]), mean=float(model["mean"])
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise StateError(f"optimal_filter: model state is incomplete: {exc}") from exc
+        self._learning = []
+        self._install(ar, zi)

@@ -1,0 +1,1 @@
+"""The server: plugin host, per-asset pipelines, replay, ingest, state store and metrics."""

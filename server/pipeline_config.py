@@ -1,0 +1,138 @@
+"""Which detectors an asset runs, with what parameters and learning length.
+
+The same section is read by ``gearwatch replay --config`` and by the server's
+per-asset pipelines, so an offline replay and the live server of one asset
+compute the same thing::
+
+    learn_revolutions: 50
+    detectors:
+      - optimal_filter                      # a registered name, default parameters
+      - name: optimal_filter_relative       # an instance name (a metric label)
+        plugin: optimal_filter
+        params: {relative: true}
+      - {plugin: cepstrum, params: {pinion_teeth: 20, wheel_teeth: 21}}
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from gearwatch.plugins.registry import check_name
+
+__all__ = [
+    "COMPARE_PIPELINE",
+    "DEFAULT_PIPELINE",
+    "ConfigError",
+    "DetectorSpec",
+    "PipelineConfig",
+    "parse_pipeline",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration value is wrong; the message names the file, the key and the expectation."""
+
+
+@dataclass(frozen=True)
+class DetectorSpec:
+    """One detector instance: its label ``name``, the registered ``plugin`` and its ``params``."""
+
+    name: str
+    plugin: str
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """The detectors of one asset and the number of healthy revolutions they learn on."""
+
+    detectors: tuple[DetectorSpec, ...]
+    learn_revolutions: int = 50
+
+
+DEFAULT_PIPELINE = PipelineConfig(
+    detectors=(
+        DetectorSpec("optimal_filter", "optimal_filter"),
+        DetectorSpec("kurtosis", "kurtosis"),
+        DetectorSpec("cepstrum", "cepstrum"),
+    )
+)
+"""The default pipeline: the optimal filter and both baselines."""
+
+COMPARE_PIPELINE = PipelineConfig(
+    detectors=(
+        DetectorSpec("optimal_filter", "optimal_filter"),
+        DetectorSpec("optimal_filter_relative", "optimal_filter", {"relative": True}),
+        DetectorSpec("kurtosis", "kurtosis"),
+        DetectorSpec("cepstrum", "cepstrum"),
+    )
+)
+"""What ``gearwatch compare`` runs by default: both optimal-filter scores and the baselines."""
+
+
+def _detector_spec(item: Any, where: str) -> DetectorSpec:
+    if isinstance(item, str):
+        item = {"plugin": item}
+    if not isinstance(item, Mapping):
+        raise ConfigError(f"{where}: expected a detector name or a mapping, got {item!r}")
+    unknown = set(item) - {"name", "plugin", "params"}
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown keys {sorted(unknown)} (expected name, plugin, params)"
+        )
+    plugin = item.get("plugin", item.get("name"))
+    if plugin is None:
+        raise ConfigError(f"{where}: 'plugin' is required")
+    name = item.get("name", plugin)
+    params = item.get("params") or {}
+    if not isinstance(params, Mapping):
+        raise ConfigError(f"{where}.params: expected a mapping, got {params!r}")
+    try:
+        check_name(name)
+        check_name(plugin)
+    except ValueError as exc:
+        raise ConfigError(f"{where}: {exc}") from exc
+    return DetectorSpec(name=name, plugin=plugin, params=dict(params))
+
+
+def parse_pipeline(
+    data: Any, where: str, default: PipelineConfig = DEFAULT_PIPELINE
+) -> PipelineConfig:
+    """Parse a pipeline mapping; missing keys take their values from ``default``.
+
+    Parameters
+    ----------
+    data : mapping or None
+        The YAML section.
+    where : str
+        ``FILE: key`` prefix for error messages.
+    default : PipelineConfig
+        Values for keys the section leaves out.
+    """
+    if data is None:
+        return default
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+    unknown = set(data) - {"detectors", "learn_revolutions"}
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown keys {sorted(unknown)} (expected detectors, learn_revolutions)"
+        )
+    learn = data.get("learn_revolutions", default.learn_revolutions)
+    if isinstance(learn, bool) or not isinstance(learn, int) or learn < 1:
+        raise ConfigError(f"{where}.learn_revolutions: expected a positive integer, got {learn!r}")
+    detectors = default.detectors
+    if "detectors" in data:
+        items = data["detectors"]
+        if not isinstance(items, list) or not items:
+            raise ConfigError(f"{where}.detectors: expected a non-empty list")
+        detectors = tuple(
+            _detector_spec(item, f"{where}.detectors[{i}]") for i, item in enumerate(items)
+        )
+        names = [d.name for d in detectors]
+        duplicates = sorted({n for n in names if names.count(n) > 1})
+        if duplicates:
+            raise ConfigError(f"{where}.detectors: names used twice: {duplicates}")
+    return PipelineConfig(detectors=detectors, learn_revolutions=learn)
