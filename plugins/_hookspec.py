@@ -8,6 +8,7 @@ detector objects directly, so pluggy adds no cost per frame.
 from __future__ import annotations
 
 import pluggy
+
 from gearwatch.plugins.registry import DetectorRegistry
 
 PROJECT = "gearwatch"

@@ -16,9 +16,10 @@ from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import numpy as np
+from numpy.typing import NDArray
+
 from gearwatch.plugins.detector import Block, DetectorResults, Phase, StateError
 from gearwatch.plugins.threshold import MaxMeanThreshold, Threshold
-from numpy.typing import NDArray
 
 __all__ = ["Scores", "ThresholdedDetector"]
 

@@ -19,11 +19,12 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from numpy.typing import NDArray
+
 from gearwatch.plugins.base import DirectScoreDetector, Scores
 from gearwatch.plugins.detector import Block, StateError
 from gearwatch.plugins.state_codec import decode_array, encode_array
-from numpy.lib.stride_tricks import sliding_window_view
-from numpy.typing import NDArray
 
 __all__ = ["CepstrumDetector", "real_cepstrum"]
 

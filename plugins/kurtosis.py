@@ -9,6 +9,7 @@ comparison is between indicators, not between thresholding habits.
 from __future__ import annotations
 
 import numpy as np
+
 from gearwatch.plugins.base import DirectScoreDetector, Scores
 from gearwatch.plugins.detector import Block
 

@@ -13,8 +13,9 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-from gearwatch.plugins.detector import StateError
 from numpy.typing import NDArray
+
+from gearwatch.plugins.detector import StateError
 
 __all__ = ["decode_array", "decode_vector", "encode_array"]
 

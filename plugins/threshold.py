@@ -16,8 +16,9 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-from gearwatch.plugins.detector import StateError
 from numpy.typing import NDArray
+
+from gearwatch.plugins.detector import StateError
 
 __all__ = ["MaxMeanThreshold", "Threshold"]
 

@@ -13,6 +13,7 @@ from collections.abc import Iterable, Mapping
 from typing import Any
 
 import pluggy
+
 from gearwatch.plugins import builtin
 from gearwatch.plugins._hookspec import PROJECT, GearwatchSpec
 from gearwatch.plugins.detector import Detector

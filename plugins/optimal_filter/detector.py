@@ -20,12 +20,13 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from gearwatch.plugins.base import Scores, ThresholdedDetector
 from gearwatch.plugins.detector import Block, StateError
 from gearwatch.plugins.optimal_filter.identification import ARModel, identify_ar
 from gearwatch.plugins.optimal_filter.kalman import SteadyStateResidualFilter, companion_form
 from gearwatch.plugins.state_codec import decode_array, decode_vector, encode_array
-from numpy.typing import NDArray
 
 __all__ = ["OptimalFilterDetector"]
 
@@ -43,7 +44,10 @@ class OptimalFilterDetector(ThresholdedDetector):
     measurement_noise_ratio : float
         R relative to the identified innovation variance σᵥ², used when
         ``measurement_noise`` is ``None`` (scale-free, so one default fits
-        every sensor).
+        every sensor). The default 0.1 trusts the measurement ten times more than
+        the model's innovation, which keeps the residual close to the one-step
+        prediction error, where an unpredicted impact shows most; on the
+        simulated bench a ratio of 10 delays detection by two days.
     relative : bool
         Score σ_r² relative to the revolution's own signal variance.
     fm : float or None
@@ -58,7 +62,7 @@ class OptimalFilterDetector(ThresholdedDetector):
         *,
         order: int = 2,
         measurement_noise: float | None = None,
-        measurement_noise_ratio: float = 1.0,
+        measurement_noise_ratio: float = 0.1,
         relative: bool = False,
         fm: float | None = None,
     ) -> None:
