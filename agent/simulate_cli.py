@@ -40,6 +40,13 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--spall-day", type=float, default=6.0, help="day the spall starts (default 6)")
     p.add_argument("--healthy", action="store_true", help="no fault, ever")
+    p.add_argument(
+        "--gain-step",
+        nargs=2,
+        type=float,
+        metavar=("DAY", "FACTOR"),
+        help="re-mount the sensor on DAY with sensitivity × FACTOR",
+    )
     p.add_argument("--samples-per-rev", type=int, default=1200, help="default 1200")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -86,9 +93,12 @@ def _run(args: argparse.Namespace) -> int:
     try:
         if args.days < 1 or args.revolutions < 1:
             raise ValueError("--days and --revolutions must be positive")
+        step_day, step = args.gain_step if args.gain_step else (None, 1.0)
         model = GearboxModel(
             samples_per_rev=args.samples_per_rev,
             spall_onset_day=None if args.healthy else args.spall_day,
+            gain_step_day=step_day,
+            gain_step=step,
         )
         write_run(
             args.out,

@@ -8,7 +8,9 @@ one revolution, at angle θ in pinion revolutions, is the sum of
   revolution of each shaft (eccentricity), so both shafts show in the cepstrum;
 * a frame resonance (a decaying sinusoid) excited at every tooth mesh;
 * white measurement noise;
-* a slow gain drift over days (lubricant warming), the same on every part;
+* a slow gain drift over days (lubricant warming), and optionally a step of
+  the sensor's sensitivity on one day (a re-mounted sensor), applied to the
+  whole measured signal;
 * from ``spall_onset_day`` on, a tooth spall on one pinion tooth: an extra
   resonance impact at that tooth's mesh, once per revolution, whose amplitude
   grows with the days since onset, with a jitter from revolution to revolution.
@@ -51,8 +53,12 @@ class GearboxModel:
     noise: float = 0.12
     load_jitter: float = 0.02
     """Relative revolution-to-revolution fluctuation of the load (gears and impacts)."""
-    drift_per_day: float = 0.002
-    """Relative gain change per day (+0.2 %/day: about 2 % over 12 days)."""
+    drift_per_day: float = 0.001
+    """Relative gain change per day (+0.1 %/day: about 1 % over 12 days)."""
+    gain_step_day: float | None = None
+    """Day a sensor is re-mounted with another sensitivity (None: never)."""
+    gain_step: float = 1.0
+    """Sensitivity factor from ``gain_step_day`` on (e.g. 1.15: the signal reads 15 % higher)."""
     spall_onset_day: float | None = 6.0
     spall_tooth: int = 1
     spall_impact: float = 1.7
@@ -77,6 +83,13 @@ class GearboxModel:
             raise ValueError(f"rpm must be positive, got {self.rpm}")
         if not 0 <= self.spall_tooth < self.pinion_teeth:
             raise ValueError(f"spall_tooth must be in [0, {self.pinion_teeth - 1}]")
+
+    def gain(self, day: float) -> float:
+        """Overall gain on ``day``: the slow drift times any sensor re-mount step."""
+        step = (
+            self.gain_step if self.gain_step_day is not None and day >= self.gain_step_day else 1.0
+        )
+        return (1.0 + self.drift_per_day * (day - 1.0)) * step
 
     def spall_amplitude(self, day: float) -> float:
         """Spall impact amplitude on ``day`` (0 before the onset)."""
@@ -126,8 +139,9 @@ class GearboxSimulator:
         theta = self._revolution + np.arange(count * spr) / spr
         signal = (self._mesh(theta) + self._impacts(count, day)).reshape(count, spr)
         load = 1.0 + m.load_jitter * self._rng.standard_normal((count, 1))
-        signal *= load * (1.0 + m.drift_per_day * (day - 1.0))
+        signal *= load
         signal += m.noise * self._rng.standard_normal(signal.shape)
+        signal *= m.gain(day)
         self._revolution += count
         return signal
 

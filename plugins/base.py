@@ -209,15 +209,22 @@ class DirectScoreDetector(ThresholdedDetector):
 
     def _save_model(self) -> dict[str, Any]:
         return {
-            "learning_scores": list(self._learning_scores),
-            "learning_extras": {k: list(v) for k, v in self._learning_extras.items()},
+            # NaN (a score not yet computable) is stored as null: strict JSON everywhere
+            "learning_scores": [s if np.isfinite(s) else None for s in self._learning_scores],
+            "learning_extras": {
+                k: [x if np.isfinite(x) else None for x in v]
+                for k, v in self._learning_extras.items()
+            },
             "scorer": self._save_scorer(),
         }
 
     def _restore_model(self, model: Mapping[str, Any]) -> None:
         try:
-            scores = [float(s) for s in model["learning_scores"]]
-            extras = {str(k): [float(x) for x in v] for k, v in model["learning_extras"].items()}
+            scores = [float("nan") if s is None else float(s) for s in model["learning_scores"]]
+            extras = {
+                str(k): [float("nan") if x is None else float(x) for x in v]
+                for k, v in model["learning_extras"].items()
+            }
             scorer = model["scorer"]
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise StateError(f"{self.kind}: model state is incomplete: {exc}") from exc

@@ -143,14 +143,14 @@ def check_input_untouched_and_validated(factory: Factory) -> None:
 
 
 def check_state_round_trip(factory: Factory) -> None:
-    """A saved state is JSON data with a version; a restored detector continues identically.
+    """A saved state is strict JSON (no NaN) with a version; a restore continues identically.
 
     Checked both mid-learning and while monitoring: a restart never re-learns
     and never changes a result.
     """
     original = factory()
     original.learn(synthetic_revolutions(LEARN // 2, seed=1))
-    state = json.loads(json.dumps(original.save_state()))
+    state = json.loads(json.dumps(original.save_state(), allow_nan=False))
     assert isinstance(state.get("version"), int), "state needs an integer 'version'"
     restored = factory()
     restored.restore_state(state)
@@ -160,7 +160,7 @@ def check_state_round_trip(factory: Factory) -> None:
     a, b = original.finish_learning(), restored.finish_learning()
     np.testing.assert_allclose(b.score, a.score, err_msg="learning did not survive a restore")
     original.score(synthetic_revolutions(5, seed=3))
-    state = json.loads(json.dumps(original.save_state()))
+    state = json.loads(json.dumps(original.save_state(), allow_nan=False))
     restored = factory()
     restored.restore_state(state)
     assert restored.phase is Phase.MONITORING, "a restored monitoring detector must monitor"

@@ -1,0 +1,329 @@
+"""The server's YAML configuration: listen addresses, the state store, per-asset pipelines.
+
+``configs/server.example.yaml`` documents every key. The file is read with
+``yaml.safe_load`` into frozen dataclasses; every mistake raises `ConfigError`
+naming the file, the key and what was expected, because a server that starts
+with a typo'd key silently ignored would monitor the wrong thing for months.
+
+Command-line flags (``--grpc-listen``, ``--metrics-listen``, ``--state``) win
+over the file, so scripts and tests need no config file at all.
+"""
+
+from __future__ import annotations
+
+import enum
+import ipaddress
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+from gearwatch.server.frames import check_asset_id
+from gearwatch.server.pipeline_config import (
+    DEFAULT_PIPELINE,
+    ConfigError,
+    PipelineConfig,
+    parse_pipeline,
+)
+from gearwatch.server.yaml_file import load_yaml
+
+__all__ = [
+    "DEFAULT_GRPC_LISTEN",
+    "DEFAULT_METRICS_LISTEN",
+    "DEFAULT_STATE_FILE",
+    "OVERRIDE_KEYS",
+    "ConfigError",
+    "GrpcConfig",
+    "MetricsConfig",
+    "ServerConfig",
+    "StateConfig",
+    "UnknownAssets",
+    "load_server_config",
+    "split_host_port",
+]
+
+DEFAULT_GRPC_LISTEN = "127.0.0.1:50051"
+DEFAULT_METRICS_LISTEN = "127.0.0.1:9109"
+DEFAULT_STATE_FILE = "gearwatch-state.sqlite"
+
+OVERRIDE_KEYS = frozenset({"grpc_listen", "metrics_listen", "state"})
+"""Keys `load_server_config` takes as overrides: the ``argparse`` dests of the CLI flags."""
+
+_MAX_INT32 = 2**31 - 1
+# Threads gearwatch.server.grpc_service keeps back from streams for health and admin calls.
+_UNARY_RESERVE = 4
+_HOSTNAME = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)(\.(?!-)[A-Za-z0-9-]{1,63}(?<!-))*\.?")
+
+
+class UnknownAssets(enum.StrEnum):
+    """What the server does with an asset the configuration does not list."""
+
+    ACCEPT = "accept"
+    REFUSE = "refuse"
+
+
+@dataclass(frozen=True)
+class GrpcConfig:
+    """The agent-facing gRPC port.
+
+    ``max_workers`` bounds the threads serving RPCs (each open agent stream
+    holds one); ``max_streams`` bounds concurrent agent streams (None: all
+    workers but the few kept for health and admin calls);
+    ``max_message_bytes`` bounds one message in either direction.
+    """
+
+    listen: str = DEFAULT_GRPC_LISTEN
+    max_workers: int = 64
+    max_streams: int | None = None
+    max_message_bytes: int = 16 * 1024 * 1024
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """The Prometheus endpoint (``/metrics``, landing page at ``/``)."""
+
+    listen: str = DEFAULT_METRICS_LISTEN
+
+
+@dataclass(frozen=True)
+class StateConfig:
+    """The state store file, already resolved to an absolute path."""
+
+    path: Path
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """The whole server configuration.
+
+    Attributes
+    ----------
+    grpc, metrics, state
+        The sections of the same names.
+    default_pipeline : PipelineConfig
+        The pipeline of an asset without its own entry.
+    unknown_assets : UnknownAssets
+        Whether an asset not under ``assets`` is served with the default
+        pipeline or refused.
+    assets : Mapping[str, PipelineConfig]
+        The assets listed in the file, each with its pipeline.
+    source : Path or None
+        The file read, if any (for messages).
+    """
+
+    grpc: GrpcConfig = GrpcConfig()
+    metrics: MetricsConfig = MetricsConfig()
+    state: StateConfig = field(default_factory=lambda: StateConfig(Path.cwd() / DEFAULT_STATE_FILE))
+    default_pipeline: PipelineConfig = DEFAULT_PIPELINE
+    unknown_assets: UnknownAssets = UnknownAssets.ACCEPT
+    assets: Mapping[str, PipelineConfig] = field(default_factory=lambda: MappingProxyType({}))
+    source: Path | None = None
+
+    def pipeline_for(self, asset: str) -> PipelineConfig | None:
+        """The pipeline ``asset`` runs, or None if the server refuses it."""
+        listed = self.assets.get(asset)
+        if listed is not None:
+            return listed
+        if self.unknown_assets is UnknownAssets.ACCEPT:
+            return self.default_pipeline
+        return None
+
+
+# -- values --------------------------------------------------------------------
+
+
+def split_host_port(text: str) -> tuple[str, int]:
+    """Split ``HOST:PORT`` (``[v6]:PORT`` for IPv6) into host and port.
+
+    Port 0 is allowed: the system picks a free port (tests, scripts).
+
+    Raises
+    ------
+    ValueError
+        If ``text`` is not of that form, with the reason.
+
+    Examples
+    --------
+    >>> split_host_port("127.0.0.1:9109")
+    ('127.0.0.1', 9109)
+    >>> split_host_port("[::1]:50051")
+    ('::1', 50051)
+    """
+    if not isinstance(text, str):
+        raise ValueError(f"expected a HOST:PORT string, got {text!r}")
+    host, sep, port_text = text.rpartition(":")
+    if not sep or not host:
+        raise ValueError(f"expected HOST:PORT, got {text!r}")
+    if not port_text.isascii() or not port_text.isdigit() or int(port_text) > 65535:
+        raise ValueError(f"port must be an integer 0-65535, got {port_text!r} in {text!r}")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+        try:
+            ipaddress.IPv6Address(host)
+        except ValueError:
+            raise ValueError(f"{host!r} in {text!r} is not an IPv6 address") from None
+    elif ":" in host:
+        raise ValueError(f"write an IPv6 address in brackets, [{host}]:{port_text}, not {text!r}")
+    elif not _HOSTNAME.fullmatch(host):
+        raise ValueError(f"{host!r} in {text!r} is not a host name or IPv4 address")
+    return host, int(port_text)
+
+
+def _listen(value: Any, where: str) -> str:
+    try:
+        split_host_port(value)
+    except ValueError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+    return str(value)
+
+
+def _int(value: Any, where: str, low: int, high: int = _MAX_INT32) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise ConfigError(f"{where}: expected an integer from {low} to {high}, got {value!r}")
+    return value
+
+
+def _section(data: Any, where: str, keys: set[str]) -> Mapping[str, Any]:
+    """A mapping with only ``keys`` (an absent or empty section is an empty mapping)."""
+    if data is None:
+        return {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+    unknown = sorted(str(k) for k in set(data) - keys)
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {unknown} (expected {', '.join(sorted(keys))})")
+    return data
+
+
+def _path(value: Any, where: str, base: Path) -> Path:
+    if not isinstance(value, str | Path) or not str(value):
+        raise ConfigError(f"{where}: expected a file path, got {value!r}")
+    path = Path(value).expanduser()
+    return path if path.is_absolute() else base / path
+
+
+# -- sections ------------------------------------------------------------------
+
+
+def _grpc(data: Any, where: str) -> GrpcConfig:
+    section = _section(data, where, {"listen", "max_workers", "max_streams", "max_message_bytes"})
+    default = GrpcConfig()
+    workers = _int(
+        section.get("max_workers", default.max_workers), f"{where}.max_workers", _UNARY_RESERVE + 1
+    )
+    streams = section.get("max_streams")
+    if streams is not None:
+        streams = _int(streams, f"{where}.max_streams", 1, workers - _UNARY_RESERVE)
+    message_bytes = section.get("max_message_bytes", default.max_message_bytes)
+    return GrpcConfig(
+        listen=_listen(section.get("listen", default.listen), f"{where}.listen"),
+        max_workers=workers,
+        max_streams=streams,
+        max_message_bytes=_int(message_bytes, f"{where}.max_message_bytes", 1024),
+    )
+
+
+def _metrics(data: Any, where: str) -> MetricsConfig:
+    section = _section(data, where, {"listen"})
+    return MetricsConfig(
+        listen=_listen(section.get("listen", DEFAULT_METRICS_LISTEN), f"{where}.listen")
+    )
+
+
+def _state(data: Any, where: str, base: Path) -> StateConfig:
+    section = _section(data, where, {"path"})
+    return StateConfig(_path(section.get("path", DEFAULT_STATE_FILE), f"{where}.path", base))
+
+
+def _unknown_assets(value: Any, where: str) -> UnknownAssets:
+    try:
+        return UnknownAssets(value)
+    except ValueError:
+        raise ConfigError(f"{where}: expected accept or refuse, got {value!r}") from None
+
+
+def _assets(data: Any, where: str, default: PipelineConfig) -> Mapping[str, PipelineConfig]:
+    if data is None:
+        return MappingProxyType({})
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: expected a mapping of asset id to pipeline")
+    assets: dict[str, PipelineConfig] = {}
+    for asset, pipeline in data.items():
+        if not isinstance(asset, str):
+            raise ConfigError(
+                f"{where}: asset id {asset!r}: expected a string (quote ids YAML reads as numbers)"
+            )
+        try:
+            check_asset_id(asset)
+        except ValueError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+        assets[asset] = parse_pipeline(pipeline, f"{where}.{asset}", default)
+    return MappingProxyType(assets)
+
+
+_TOP_KEYS = {"grpc", "metrics", "state", "default_pipeline", "unknown_assets", "assets"}
+
+
+def _parse(data: Any, source: str, base: Path) -> ServerConfig:
+    top = _section(data, f"{source}: (top level)", _TOP_KEYS)
+    default = parse_pipeline(top.get("default_pipeline"), f"{source}: default_pipeline")
+    return ServerConfig(
+        grpc=_grpc(top.get("grpc"), f"{source}: grpc"),
+        metrics=_metrics(top.get("metrics"), f"{source}: metrics"),
+        state=_state(top.get("state"), f"{source}: state", base),
+        default_pipeline=default,
+        unknown_assets=_unknown_assets(
+            top.get("unknown_assets", UnknownAssets.ACCEPT.value), f"{source}: unknown_assets"
+        ),
+        assets=_assets(top.get("assets"), f"{source}: assets", default),
+    )
+
+
+def _apply_overrides(config: ServerConfig, overrides: Mapping[str, Any]) -> ServerConfig:
+    unknown = sorted(set(overrides) - OVERRIDE_KEYS)
+    if unknown:
+        raise ConfigError(
+            f"overrides: unknown keys {unknown} (expected {', '.join(sorted(OVERRIDE_KEYS))})"
+        )
+    if overrides.get("grpc_listen") is not None:
+        listen = _listen(overrides["grpc_listen"], "command line: --grpc-listen")
+        config = replace(config, grpc=replace(config.grpc, listen=listen))
+    if overrides.get("metrics_listen") is not None:
+        listen = _listen(overrides["metrics_listen"], "command line: --metrics-listen")
+        config = replace(config, metrics=MetricsConfig(listen))
+    if overrides.get("state") is not None:
+        path = _path(overrides["state"], "command line: --state", Path.cwd())
+        config = replace(config, state=StateConfig(path))
+    return config
+
+
+def load_server_config(
+    path: Path | None, overrides: Mapping[str, Any] | None = None
+) -> ServerConfig:
+    """Read the server configuration and apply command-line overrides.
+
+    Parameters
+    ----------
+    path : Path or None
+        The YAML file; None uses the defaults (state file in the current
+        directory).
+    overrides : mapping, optional
+        ``grpc_listen``, ``metrics_listen``, ``state`` from the command line;
+        None values are ignored, so ``argparse`` dests can be passed as they
+        are. A relative ``state`` resolves against the current directory, a
+        relative ``state.path`` in the file against the file's folder.
+
+    Raises
+    ------
+    ConfigError
+        Naming the file (or the flag), the key and what was expected.
+    """
+    if path is None:
+        config = ServerConfig(state=StateConfig(Path.cwd() / DEFAULT_STATE_FILE))
+    else:
+        path = Path(path)
+        config = _parse(load_yaml(path), str(path), path.resolve().parent)
+        config = replace(config, source=path)
+    return _apply_overrides(config, overrides or {})

@@ -1,0 +1,457 @@
+"""The server's Prometheus metrics: per-asset detector results and the server's own.
+
+Per-asset values live on a `ResultsBoard`, a thread-safe board of the latest
+results that the ingest path writes and a custom collector reads at scrape
+time. Reading a board instead of keeping labelled client metrics means an
+asset removed from the server disappears from the exposition at once, and the
+hot path only stores a few numbers. The server's own processing-latency
+histogram is ordinary direct instrumentation.
+
+Counters are kept as well as gauges for decisions
+(``gearwatch_revolutions_flagged_total``) so that no flagged revolution is lost
+between two scrapes. ``gearwatch_revolutions_total`` shows the asset's life
+total, which the state store persists, so it does not restart at zero with the
+server.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from importlib import metadata
+
+import numpy as np
+from prometheus_client import CollectorRegistry, Histogram
+from prometheus_client.gc_collector import GCCollector
+from prometheus_client.metrics_core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.platform_collector import PlatformCollector
+from prometheus_client.process_collector import ProcessCollector
+
+from gearwatch.plugins.detector import Phase
+from gearwatch.server.pipeline import DetectorSlot, Scored
+
+__all__ = [
+    "LATENCY_BUCKETS",
+    "RESIDUAL_VARIANCE_EXTRA",
+    "VERSION",
+    "BoardCollector",
+    "ResultsBoard",
+    "ServerMetrics",
+    "default_registry",
+]
+
+RESIDUAL_VARIANCE_EXTRA = "residual_variance"
+"""The `DetectorResults.extras` key exported as ``gearwatch_residual_variance``."""
+
+LATENCY_BUCKETS = (
+    0.0005,
+    0.001,
+    0.0025,
+    0.005,
+    0.01,
+    0.025,
+    0.05,
+    0.1,
+    0.25,
+    0.5,
+    1.0,
+    2.5,
+    5.0,
+    10.0,
+)
+"""Processing-latency buckets in seconds: 0.5 ms (one block, one detector) to 10 s (stalled)."""
+
+_NAN = float("nan")
+
+
+def _package_version() -> str:
+    try:
+        return metadata.version("gearwatch")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+VERSION = _package_version()
+"""The installed gearwatch version, the default of ``gearwatch_build_info{version}``."""
+
+
+@dataclass
+class _DetectorValues:
+    """The latest values of one detector of one asset."""
+
+    cdd: int = 0
+    score: float = _NAN
+    threshold: float = _NAN
+    residual_variance: float | None = None
+    learning_progress: float = 0.0
+    flagged: int = 0
+    errors: int = 0
+
+
+@dataclass
+class _AssetValues:
+    """The latest values of one asset; ``served`` is False for rejection-only entries."""
+
+    served: bool = False
+    revolutions: int = 0
+    last_timestamp: float | None = None
+    detectors: dict[str, _DetectorValues] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)
+    dropped: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class _Latest:
+    """One detector's last row of a block, read from the arrays before taking the lock."""
+
+    cdd: int
+    score: float
+    threshold: float
+    residual_variance: float | None
+    flagged: int
+
+
+def _latest(scored: Scored) -> _Latest | None:
+    """The last row and the flagged count of one `Scored`, without a per-row loop."""
+    results = scored.results
+    if len(results) == 0:
+        return None
+    extra = results.extras.get(RESIDUAL_VARIANCE_EXTRA)
+    flagged = int(np.count_nonzero(results.cdd)) if results.phase is Phase.MONITORING else 0
+    return _Latest(
+        cdd=int(results.cdd[-1]),
+        score=float(results.score[-1]),
+        threshold=float(results.threshold),
+        residual_variance=None if extra is None or len(extra) == 0 else float(extra[-1]),
+        flagged=flagged,
+    )
+
+
+class ResultsBoard:
+    """The latest per-asset results, written by stream threads, read at scrape time.
+
+    Every method takes one lock for a few dictionary updates, so stream
+    threads do not wait on each other or on a scrape for long; a scrape copies
+    the board under the lock and builds the exposition outside it.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._assets: dict[str, _AssetValues] = {}
+        self._agents = 0
+
+    def ensure_asset(
+        self,
+        asset: str,
+        detectors: Sequence[str],
+        revolutions: int = 0,
+        last_timestamp: float | None = None,
+    ) -> None:
+        """Put ``asset`` on the board with its detectors, so its series exist from the start.
+
+        Detector values already on the board are kept; detectors not in
+        ``detectors`` are removed (the pipeline changed). ``revolutions`` is the
+        persisted life total and ``last_timestamp`` the stored time of the last
+        revolution, if known.
+        """
+        with self._lock:
+            entry = self._assets.setdefault(asset, _AssetValues())
+            entry.served = True
+            entry.revolutions = revolutions
+            if last_timestamp is not None:
+                entry.last_timestamp = last_timestamp
+            entry.detectors = {
+                name: entry.detectors.get(name) or _DetectorValues() for name in detectors
+            }
+
+    def record(
+        self,
+        asset: str,
+        scored: Sequence[Scored],
+        slots: Sequence[DetectorSlot],
+        revolutions: int,
+        last_timestamp: float,
+    ) -> None:
+        """Take in the outcome of one block of revolutions.
+
+        Parameters
+        ----------
+        asset : str
+            The asset id.
+        scored : sequence of Scored
+            What `AssetPipeline.process` returned for the block; each
+            detector's last row becomes its gauges, its monitoring rows with
+            C_dd = 1 are added to its flagged counter.
+        slots : sequence of DetectorSlot
+            The pipeline's slots: learning progress and error count.
+        revolutions : int
+            The asset's life total after the block.
+        last_timestamp : float
+            Unix time of the block's last revolution.
+        """
+        latest = [(s.detector, _latest(s)) for s in scored]
+        progress = [(s.name, s.learning_progress, s.errors) for s in slots]
+        with self._lock:
+            entry = self._assets.setdefault(asset, _AssetValues())
+            entry.served = True
+            entry.revolutions = revolutions
+            entry.last_timestamp = last_timestamp
+            for name, value in latest:
+                if value is not None:
+                    _apply(entry.detectors.setdefault(name, _DetectorValues()), value)
+            for name, ratio, errors in progress:
+                values = entry.detectors.setdefault(name, _DetectorValues())
+                values.learning_progress = ratio
+                values.errors = errors
+
+    def reject(self, asset: str, reason: str) -> None:
+        """Count one rejected frame of ``asset`` (served or not) for ``reason``."""
+        with self._lock:
+            entry = self._assets.setdefault(asset, _AssetValues())
+            entry.rejected[reason] = entry.rejected.get(reason, 0) + 1
+
+    def drop(self, asset: str, reason: str, frames: int = 1) -> None:
+        """Count ``frames`` frames of ``asset`` lost before reaching the server (a gap)."""
+        with self._lock:
+            entry = self._assets.setdefault(asset, _AssetValues())
+            entry.dropped[reason] = entry.dropped.get(reason, 0) + frames
+
+    def remove_asset(self, asset: str) -> None:
+        """Take ``asset`` off the board: its series disappear from the next scrape."""
+        with self._lock:
+            self._assets.pop(asset, None)
+
+    def agents(self, delta: int) -> None:
+        """Change the count of connected agents by ``delta`` (+1 on connect, -1 on close)."""
+        with self._lock:
+            self._agents += delta
+
+    def _snapshot(self) -> tuple[dict[str, _AssetValues], int]:
+        """A deep copy of the board and the agent count, for one scrape."""
+        with self._lock:
+            assets = {
+                name: _AssetValues(
+                    served=e.served,
+                    revolutions=e.revolutions,
+                    last_timestamp=e.last_timestamp,
+                    detectors={d: _copy(v) for d, v in e.detectors.items()},
+                    rejected=dict(e.rejected),
+                    dropped=dict(e.dropped),
+                )
+                for name, e in self._assets.items()
+            }
+            return assets, self._agents
+
+
+def _apply(values: _DetectorValues, latest: _Latest) -> None:
+    values.cdd = latest.cdd
+    values.score = latest.score
+    values.threshold = latest.threshold
+    if latest.residual_variance is not None:
+        values.residual_variance = latest.residual_variance
+    values.flagged += latest.flagged
+
+
+def _copy(values: _DetectorValues) -> _DetectorValues:
+    return _DetectorValues(**vars(values))
+
+
+class _Families:
+    """The metric families of one scrape, filled asset by asset."""
+
+    def __init__(self) -> None:
+        det = ["asset", "detector"]
+        self.cdd = GaugeMetricFamily(
+            "gearwatch_cdd", "Decision C_dd of the last revolution (1 = fault).", labels=det
+        )
+        self.score = GaugeMetricFamily(
+            "gearwatch_score", "The detector's score of the last revolution.", labels=det
+        )
+        self.residual_variance = GaugeMetricFamily(
+            "gearwatch_residual_variance",
+            "Residual variance sigma_r^2 of the last revolution (detectors that report it).",
+            labels=det,
+        )
+        self.threshold = GaugeMetricFamily(
+            "gearwatch_threshold", "Threshold S_d the score is held against.", labels=det
+        )
+        self.learning = GaugeMetricFamily(
+            "gearwatch_learning_progress_ratio",
+            "Fraction of the learning period done (1 = monitoring).",
+            labels=det,
+        )
+        self.last_timestamp = GaugeMetricFamily(
+            "gearwatch_last_revolution_timestamp_seconds",
+            "Unix time of the asset's last processed revolution.",
+            labels=["asset"],
+        )
+        self.revolutions = CounterMetricFamily(
+            "gearwatch_revolutions_total",
+            "Revolutions processed over the asset's life (persisted).",
+            labels=["asset"],
+        )
+        self.flagged = CounterMetricFamily(
+            "gearwatch_revolutions_flagged_total",
+            "Monitored revolutions with C_dd = 1 since the server started.",
+            labels=det,
+        )
+        self.rejected = CounterMetricFamily(
+            "gearwatch_frames_rejected_total",
+            "Frames rejected by the server, by reason.",
+            labels=["asset", "reason"],
+        )
+        self.errors = CounterMetricFamily(
+            "gearwatch_detector_errors_total",
+            "Blocks a detector failed on (isolated and logged).",
+            labels=det,
+        )
+        self.dropped = CounterMetricFamily(
+            "gearwatch_frames_dropped_total",
+            "Frames lost before reaching the server (agent buffer full, gap), by reason.",
+            labels=["asset", "reason"],
+        )
+
+    def add_asset(self, asset: str, values: _AssetValues) -> None:
+        for reason, count in sorted(values.rejected.items()):
+            self.rejected.add_metric([asset, reason], count)
+        for reason, count in sorted(values.dropped.items()):
+            self.dropped.add_metric([asset, reason], count)
+        if not values.served:
+            return
+        self.revolutions.add_metric([asset], values.revolutions)
+        if values.last_timestamp is not None:
+            self.last_timestamp.add_metric([asset], values.last_timestamp)
+        for detector, d in values.detectors.items():
+            self._add_detector([asset, detector], d)
+
+    def _add_detector(self, labels: list[str], d: _DetectorValues) -> None:
+        self.cdd.add_metric(labels, d.cdd)
+        self.learning.add_metric(labels, d.learning_progress)
+        self.flagged.add_metric(labels, d.flagged)
+        self.errors.add_metric(labels, d.errors)
+        if not math.isnan(d.score):
+            self.score.add_metric(labels, d.score)
+        if not math.isnan(d.threshold):
+            self.threshold.add_metric(labels, d.threshold)
+        if d.residual_variance is not None and not math.isnan(d.residual_variance):
+            self.residual_variance.add_metric(labels, d.residual_variance)
+
+    def all(self) -> list[Metric]:
+        return [
+            self.cdd,
+            self.score,
+            self.residual_variance,
+            self.threshold,
+            self.learning,
+            self.last_timestamp,
+            self.revolutions,
+            self.flagged,
+            self.rejected,
+            self.errors,
+            self.dropped,
+        ]
+
+
+class BoardCollector:
+    """A Prometheus collector that turns a `ResultsBoard` into metric families.
+
+    Parameters
+    ----------
+    board : ResultsBoard
+        The board to read at every scrape.
+    version : str
+        Reported as ``gearwatch_build_info{version}``.
+    """
+
+    def __init__(self, board: ResultsBoard, version: str) -> None:
+        self._board = board
+        self._version = version
+
+    def describe(self) -> Iterable[Metric]:
+        """The families without samples, so registering does not run a scrape."""
+        return [*_Families().all(), *self._server_families(0, 0)]
+
+    def collect(self) -> Iterable[Metric]:
+        """Every family, from one consistent copy of the board."""
+        assets, agents = self._board._snapshot()
+        families = _Families()
+        for asset in sorted(assets):
+            families.add_asset(asset, assets[asset])
+        served = sum(1 for v in assets.values() if v.served)
+        return [*families.all(), *self._server_families(served, agents)]
+
+    def _server_families(self, assets: int, agents: int) -> list[Metric]:
+        build = GaugeMetricFamily(
+            "gearwatch_build_info", "gearwatch build (always 1).", labels=["version"]
+        )
+        build.add_metric([self._version], 1)
+        return [
+            GaugeMetricFamily("gearwatch_assets", "Assets the server serves.", value=assets),
+            GaugeMetricFamily(
+                "gearwatch_connected_agents", "Agent streams currently open.", value=agents
+            ),
+            build,
+        ]
+
+
+def default_registry() -> CollectorRegistry:
+    """A fresh registry with the process, platform and GC collectors.
+
+    Not the global ``prometheus_client.REGISTRY``: two servers in one process
+    (tests, ``gearwatch demo``) would clash on it, while the process metrics
+    (``process_resident_memory_bytes``) are what memory-per-asset checks read.
+    """
+    registry = CollectorRegistry()
+    ProcessCollector(registry=registry)
+    PlatformCollector(registry=registry)
+    GCCollector(registry=registry)
+    return registry
+
+
+class ServerMetrics:
+    """The server's metrics: the results board, its collector and the latency histogram.
+
+    Parameters
+    ----------
+    registry : CollectorRegistry or None
+        Where to register; None makes `default_registry`. Tests pass a fresh
+        ``CollectorRegistry()``.
+    version : str
+        Reported by ``gearwatch_build_info``; defaults to the installed version.
+
+    Attributes
+    ----------
+    board : ResultsBoard
+        Where the ingest path writes per-asset results.
+    registry : CollectorRegistry
+        What the metrics endpoint serves.
+
+    Examples
+    --------
+    >>> from prometheus_client import CollectorRegistry, generate_latest
+    >>> metrics = ServerMetrics(CollectorRegistry(), version="0.1.0")
+    >>> metrics.board.ensure_asset("gearbox-01", ["optimal_filter"])
+    >>> b'gearwatch_cdd{asset="gearbox-01",detector="optimal_filter"} 0.0' in generate_latest(
+    ...     metrics.registry
+    ... )
+    True
+    """
+
+    def __init__(self, registry: CollectorRegistry | None = None, version: str = VERSION) -> None:
+        self.registry = default_registry() if registry is None else registry
+        self.version = version
+        self.board = ResultsBoard()
+        self.collector = BoardCollector(self.board, self.version)
+        self.registry.register(self.collector)
+        self._latency = Histogram(
+            "gearwatch_processing_latency_seconds",
+            "Time from receiving a message to committing its revolutions.",
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+
+    def observe_latency(self, seconds: float) -> None:
+        """Record the processing time of one message."""
+        self._latency.observe(seconds)

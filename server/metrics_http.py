@@ -1,0 +1,153 @@
+"""The metrics HTTP endpoint: ``/metrics`` for Prometheus and a landing page at ``/``.
+
+``/metrics`` is prometheus_client's own WSGI app, so content negotiation
+(OpenMetrics when the scraper asks for it, gzip when it accepts it, ``name[]``
+filters) behaves exactly as in any other Python exporter. Around it sits a
+small router: a landing page at ``/`` so a person who opens the port in a
+browser sees what it is, and 404 for everything else instead of
+prometheus_client's habit of serving metrics on every path.
+
+Each request runs in its own thread, so a slow scraper never blocks another.
+"""
+
+from __future__ import annotations
+
+import html
+import socket
+import threading
+from collections.abc import Callable, Iterable
+from socketserver import ThreadingMixIn
+from typing import Any
+from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
+
+from prometheus_client import CollectorRegistry, make_wsgi_app
+
+from gearwatch.server.config import split_host_port
+from gearwatch.server.metrics import VERSION
+
+__all__ = ["MetricsHttpServer", "start_metrics_http"]
+
+_POLL_SECONDS = 0.1
+"""How often the serving loop checks for `MetricsHttpServer.stop` (it bounds stop's wait)."""
+
+_StartResponse = Callable[..., Any]
+_Environ = dict[str, Any]
+_WsgiApp = Callable[[_Environ, _StartResponse], Iterable[bytes]]
+
+
+class _ThreadingWSGIServer(ThreadingMixIn, WSGIServer):
+    """One thread per request; daemon threads so a hung scrape cannot block exit."""
+
+    daemon_threads = True
+    allow_reuse_address = True
+
+
+class _IPv6WSGIServer(_ThreadingWSGIServer):
+    """The same on an IPv6 socket (``[::1]:9109``)."""
+
+    address_family = socket.AF_INET6
+
+
+class _QuietHandler(WSGIRequestHandler):
+    """Does not write a line to stderr per scrape."""
+
+    def log_message(self, format: str, *args: Any) -> None:
+        """Log nothing."""
+
+
+def _landing_page(version: str) -> bytes:
+    name = html.escape(f"gearwatch {version}")
+    return (
+        '<!DOCTYPE html>\n<html><head><meta charset="utf-8">'
+        f"<title>{name}</title></head>\n<body><h1>{name}</h1>\n"
+        "<p>Gearbox condition monitoring: decision C_dd, residual variance and thresholds "
+        "per asset and detector.</p>\n"
+        '<p><a href="/metrics">Metrics</a></p>\n</body></html>\n'
+    ).encode()
+
+
+def _router(metrics_app: _WsgiApp, version: str) -> _WsgiApp:
+    """Send ``/metrics`` to prometheus_client, ``/`` to the landing page, the rest to 404."""
+    page = _landing_page(version)
+
+    def app(environ: _Environ, start_response: _StartResponse) -> Iterable[bytes]:
+        path = environ.get("PATH_INFO", "")
+        if path == "/metrics":
+            return metrics_app(environ, start_response)
+        if path == "/":
+            if environ.get("REQUEST_METHOD") != "GET":
+                start_response("405 Method Not Allowed", [("Allow", "GET")])
+                return [b""]
+            start_response("200 OK", [("Content-Type", "text/html; charset=utf-8")])
+            return [page]
+        body = b"404 Not Found: see /metrics\n"
+        start_response("404 Not Found", [("Content-Type", "text/plain; charset=utf-8")])
+        return [body]
+
+    return app
+
+
+class MetricsHttpServer:
+    """A running metrics endpoint; `stop` shuts it down and frees the port."""
+
+    def __init__(self, server: WSGIServer, thread: threading.Thread) -> None:
+        self._server = server
+        self._thread = thread
+        self.host = str(server.server_address[0])
+        self.port = int(server.server_address[1])
+
+    @property
+    def url(self) -> str:
+        """The base URL, e.g. ``http://127.0.0.1:9109/``."""
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}/"
+
+    def stop(self) -> None:
+        """Stop serving, wait for the serving thread and close the socket; idempotent."""
+        if self._thread.is_alive():
+            self._server.shutdown()
+            self._thread.join()
+        self._server.server_close()
+
+
+def start_metrics_http(
+    listen: str, registry: CollectorRegistry, *, version: str = VERSION
+) -> tuple[MetricsHttpServer, int]:
+    """Serve ``registry`` over HTTP on ``listen`` from a background thread.
+
+    Parameters
+    ----------
+    listen : str
+        ``HOST:PORT`` (``[v6]:PORT`` for IPv6); port 0 picks a free port.
+    registry : CollectorRegistry
+        What ``/metrics`` exposes.
+    version : str
+        Shown on the landing page (default: the installed version).
+
+    Returns
+    -------
+    server : MetricsHttpServer
+        Call ``server.stop()`` to shut it down.
+    port : int
+        The port actually bound (useful with port 0).
+
+    Raises
+    ------
+    ValueError
+        If ``listen`` is not ``HOST:PORT``.
+    OSError
+        If the address cannot be bound (in use, not local).
+    """
+    host, port = split_host_port(listen)
+    server_class = _IPv6WSGIServer if ":" in host else _ThreadingWSGIServer
+    app = _router(make_wsgi_app(registry), version)
+    httpd = make_server(host, port, app, server_class=server_class, handler_class=_QuietHandler)
+    thread = threading.Thread(
+        target=httpd.serve_forever,
+        kwargs={"poll_interval": _POLL_SECONDS},
+        name=f"metrics-http-{listen}",
+        daemon=True,
+    )
+    thread.start()
+    server = MetricsHttpServer(httpd, thread)
+    return server, server.port

@@ -1,0 +1,403 @@
+"""The state store: each asset's pipeline state and last committed sequence number.
+
+The server acknowledges a frame only after its effect on the detectors is
+committed here, and a restart resumes from what is stored: the learned
+baselines, the life revolution count and the sequence number to resume from.
+State and sequence number are written in one transaction, so a crash can never
+leave a baseline that has seen frames the agent will send again (or the
+reverse).
+
+`StateStore` is the small interface the server depends on, so a shared database
+can replace SQLite when several servers share one fleet. `SqliteStateStore` is
+the default: one file, WAL journal, ``synchronous=FULL``.
+
+A file that is not a gearwatch store (another application's SQLite database, a
+text file, a damaged or newer-schema store) raises `StoreError` naming the path
+and the problem; it is never written to, let alone overwritten.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Protocol, Self
+
+__all__ = [
+    "APPLICATION_ID",
+    "SCHEMA_VERSION",
+    "AssetRecord",
+    "SqliteStateStore",
+    "StateStore",
+    "StoreError",
+]
+
+APPLICATION_ID = 0x47574154
+"""``PRAGMA application_id`` of a gearwatch store: ASCII ``GWAT``."""
+
+SCHEMA_VERSION = 1
+"""``PRAGMA user_version`` this code writes; a store with a higher one is refused."""
+
+_SCHEMA = """
+CREATE TABLE asset_state (
+    asset          TEXT PRIMARY KEY NOT NULL,
+    last_sequence  INTEGER,
+    pipeline_state TEXT,
+    revolutions    INTEGER NOT NULL,
+    updated_at     REAL NOT NULL
+)
+"""
+
+_COLUMNS = ("asset", "last_sequence", "pipeline_state", "revolutions", "updated_at")
+_SELECT = ", ".join(_COLUMNS)
+
+# The upsert refuses a sequence number going backwards: that only happens when
+# two streams race for one asset, and letting it through would undo a commit.
+_UPSERT = """
+INSERT INTO asset_state (asset, last_sequence, pipeline_state, revolutions, updated_at)
+VALUES (?, ?, ?, ?, ?)
+ON CONFLICT (asset) DO UPDATE SET
+    last_sequence = excluded.last_sequence,
+    pipeline_state = excluded.pipeline_state,
+    revolutions = excluded.revolutions,
+    updated_at = excluded.updated_at
+WHERE asset_state.last_sequence IS NULL OR excluded.last_sequence >= asset_state.last_sequence
+"""
+
+_BUSY_TIMEOUT_MS = 10_000
+
+
+class StoreError(Exception):
+    """The state store cannot be opened, read or written; the message says why."""
+
+
+@dataclass(frozen=True)
+class AssetRecord:
+    """What the store holds for one asset.
+
+    Attributes
+    ----------
+    asset : str
+        The asset id.
+    last_sequence : int or None
+        Highest committed frame sequence number; None if the state was reset
+        while keeping the record.
+    pipeline_state : dict or None
+        What `AssetPipeline.save_state` returned; None after `forget_state`.
+    revolutions : int
+        Revolutions applied over the asset's life.
+    updated_at : float
+        Unix time of the last write.
+    """
+
+    asset: str
+    last_sequence: int | None
+    pipeline_state: dict[str, Any] | None
+    revolutions: int
+    updated_at: float
+
+
+class StateStore(Protocol):
+    """What the server needs from a state store; kept small so other databases fit."""
+
+    def load(self, asset: str) -> AssetRecord | None:
+        """The record of ``asset``, or None if it has none."""
+        ...
+
+    def load_all(self) -> dict[str, AssetRecord]:
+        """Every record, by asset id."""
+        ...
+
+    def commit(
+        self,
+        asset: str,
+        last_sequence: int,
+        pipeline_state: Mapping[str, Any],
+        revolutions: int,
+    ) -> None:
+        """Store state and sequence number in one transaction, durably, before returning.
+
+        Raises `StoreError` (and keeps the previous record) if it cannot.
+        """
+        ...
+
+    def delete(self, asset: str) -> bool:
+        """Remove the record of ``asset``; False if it had none."""
+        ...
+
+    def forget_state(self, asset: str) -> bool:
+        """Drop the pipeline state but keep sequence number and life revolutions.
+
+        This is what a re-learn after a repair wants: the detectors start
+        learning anew, while frames already committed are still recognised as
+        such. False if the asset has no record.
+        """
+        ...
+
+    def assets(self) -> list[str]:
+        """Asset ids with a record, sorted."""
+        ...
+
+    def close(self) -> None:
+        """Release the store; further calls raise `StoreError`."""
+        ...
+
+
+def _encode_state(asset: str, state: Mapping[str, Any]) -> str:
+    """Compact JSON text of ``state``.
+
+    NaN and Infinity are written as Python's JSON extension (``NaN``) because
+    learning-phase scores may hold NaN; `json.loads` reads them back exactly.
+    """
+    if not isinstance(state, Mapping):
+        raise StoreError(f"asset {asset!r}: pipeline state must be a mapping, got {type(state)}")
+    try:
+        return json.dumps(dict(state), separators=(",", ":"), allow_nan=True)
+    except (TypeError, ValueError) as exc:
+        raise StoreError(
+            f"asset {asset!r}: pipeline state is not JSON-serialisable: {exc}"
+        ) from exc
+
+
+def _check_commit_args(asset: str, last_sequence: int, revolutions: int) -> None:
+    if not isinstance(asset, str) or not asset:
+        raise StoreError(f"asset id must be a non-empty string, got {asset!r}")
+    for name, value in (("last_sequence", last_sequence), ("revolutions", revolutions)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise StoreError(f"asset {asset!r}: {name} must be an integer ≥ 0, got {value!r}")
+
+
+class SqliteStateStore:
+    """The default `StateStore`: one SQLite file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The store file; its parent folder is created. A missing or empty file
+        becomes a new store.
+
+    Raises
+    ------
+    StoreError
+        If the file is not a gearwatch store, has a newer schema, is damaged,
+        or cannot be opened.
+
+    Notes
+    -----
+    *Durability.* The journal is WAL (readers such as ``gearwatch status`` do
+    not block the server's writes) with ``synchronous=FULL``: the WAL is
+    fsynced at every commit. An ack promises the agent that it may drop the
+    frame, so a committed transaction must survive a power cut, which
+    ``NORMAL`` does not guarantee in WAL mode (it may lose the last commits).
+
+    *Threads.* One connection shared by every thread, behind a lock. SQLite
+    admits one writer at a time per file anyway, so connections per thread
+    would only queue on SQLite's file lock with its sleep-and-retry busy
+    handler (adding latency) and could not be closed from `close`; reads are
+    rare (stream start, status). JSON encoding, the costly part of a commit
+    for a learning-phase state, is done before taking the lock.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> with SqliteStateStore(folder / "state.sqlite") as store:
+    ...     store.commit("gearbox-01", 41, {"version": 1}, revolutions=42)
+    ...     store.load("gearbox-01").last_sequence
+    41
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._lock = threading.Lock()
+        self._conn: sqlite3.Connection | None = self._open()
+
+    # -- opening ---------------------------------------------------------------
+
+    def _open(self) -> sqlite3.Connection:
+        if self.path.exists() and not self.path.is_file():
+            raise StoreError(f"{self.path}: not a regular file")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            conn = sqlite3.connect(
+                self.path, isolation_level=None, check_same_thread=False, timeout=10.0
+            )
+        except (OSError, sqlite3.Error) as exc:
+            raise StoreError(f"{self.path}: cannot open the state store: {exc}") from exc
+        try:
+            self._prepare(conn)
+        except BaseException:
+            conn.close()
+            raise
+        return conn
+
+    def _prepare(self, conn: sqlite3.Connection) -> None:
+        """Check (or create) the schema first: nothing is written to a foreign file."""
+        try:
+            if self._is_blank(conn):
+                self._create(conn)
+            self._check_schema(conn)
+            self._check_integrity(conn)
+            mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                raise StoreError(f"{self.path}: cannot use WAL journal mode (got {mode!r})")
+            conn.execute("PRAGMA synchronous=FULL")
+            conn.execute(f"PRAGMA busy_timeout={_BUSY_TIMEOUT_MS}")
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(
+                f"{self.path}: not a gearwatch state store: {exc} (the file was left untouched)"
+            ) from exc
+
+    @staticmethod
+    def _header(conn: sqlite3.Connection) -> tuple[int, int, list[str]]:
+        app_id = int(conn.execute("PRAGMA application_id").fetchone()[0])
+        version = int(conn.execute("PRAGMA user_version").fetchone()[0])
+        names = [row[0] for row in conn.execute("SELECT name FROM sqlite_master ORDER BY name")]
+        return app_id, version, names
+
+    def _is_blank(self, conn: sqlite3.Connection) -> bool:
+        return self._header(conn) == (0, 0, [])
+
+    def _create(self, conn: sqlite3.Connection) -> None:
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            if self._is_blank(conn):  # another process may have won the race
+                conn.execute(_SCHEMA)
+                conn.execute(f"PRAGMA application_id={APPLICATION_ID}")
+                conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+
+    def _check_schema(self, conn: sqlite3.Connection) -> None:
+        app_id, version, names = self._header(conn)
+        if app_id != APPLICATION_ID:
+            raise StoreError(
+                f"{self.path}: not a gearwatch state store: an SQLite database of another "
+                f"application (application_id {app_id:#x}, tables {names}); "
+                "it was left untouched: point the state path at a new file"
+            )
+        if version > SCHEMA_VERSION:
+            raise StoreError(
+                f"{self.path}: state store schema version {version} is newer than this "
+                f"gearwatch supports ({SCHEMA_VERSION}): upgrade gearwatch"
+            )
+        columns = tuple(row[1] for row in conn.execute("PRAGMA table_info(asset_state)"))
+        if version < 1 or columns != _COLUMNS:
+            raise StoreError(
+                f"{self.path}: gearwatch state store is damaged: schema version {version}, "
+                f"asset_state columns {list(columns)}"
+            )
+
+    def _check_integrity(self, conn: sqlite3.Connection) -> None:
+        problems = [row[0] for row in conn.execute("PRAGMA quick_check")]
+        if problems != ["ok"]:
+            raise StoreError(f"{self.path}: state store is damaged: {'; '.join(problems[:5])}")
+
+    # -- access ----------------------------------------------------------------
+
+    def _connection(self) -> sqlite3.Connection:
+        if self._conn is None:
+            raise StoreError(f"{self.path}: the state store is closed")
+        return self._conn
+
+    def _execute(self, sql: str, params: tuple[Any, ...] = ()) -> int:
+        """Run one statement (its own transaction) under the lock; returns the row count."""
+        with self._lock:
+            try:
+                return self._connection().execute(sql, params).rowcount
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: {exc}") from exc
+
+    def _query(self, sql: str, params: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
+        """Fetch every row of one query under the lock (a cursor must not outlive it)."""
+        with self._lock:
+            try:
+                return self._connection().execute(sql, params).fetchall()
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: {exc}") from exc
+
+    def _record(self, row: tuple[Any, ...]) -> AssetRecord:
+        asset, last_sequence, text, revolutions, updated_at = row
+        state: dict[str, Any] | None = None
+        if text is not None:
+            try:
+                state = json.loads(text)
+            except ValueError as exc:
+                raise StoreError(
+                    f"{self.path}: asset {asset!r}: stored state is damaged: {exc}"
+                ) from exc
+        return AssetRecord(asset, last_sequence, state, int(revolutions), float(updated_at))
+
+    def load(self, asset: str) -> AssetRecord | None:
+        """The record of ``asset``, or None if it has none."""
+        rows = self._query(f"SELECT {_SELECT} FROM asset_state WHERE asset = ?", (asset,))
+        return self._record(rows[0]) if rows else None
+
+    def load_all(self) -> dict[str, AssetRecord]:
+        """Every record, by asset id."""
+        rows = self._query(f"SELECT {_SELECT} FROM asset_state ORDER BY asset")
+        return {row[0]: self._record(row) for row in rows}
+
+    def commit(
+        self,
+        asset: str,
+        last_sequence: int,
+        pipeline_state: Mapping[str, Any],
+        revolutions: int,
+    ) -> None:
+        """Store state and sequence number in one durable transaction.
+
+        Raises
+        ------
+        StoreError
+            If the state is not JSON-serialisable, ``last_sequence`` is lower
+            than the one stored (two streams racing for one asset), or the
+            write fails. The previous record is then unchanged.
+        """
+        _check_commit_args(asset, last_sequence, revolutions)
+        text = _encode_state(asset, pipeline_state)
+        now = time.time()
+        if self._execute(_UPSERT, (asset, last_sequence, text, revolutions, now)) == 0:
+            stored = self.load(asset)
+            raise StoreError(
+                f"{self.path}: asset {asset!r}: sequence number {last_sequence} is below the "
+                f"committed {stored.last_sequence if stored else None}: not stored"
+            )
+
+    def delete(self, asset: str) -> bool:
+        """Remove the record of ``asset``; False if it had none."""
+        return self._execute("DELETE FROM asset_state WHERE asset = ?", (asset,)) > 0
+
+    def forget_state(self, asset: str) -> bool:
+        """Drop the pipeline state, keep sequence number and life revolutions."""
+        sql = "UPDATE asset_state SET pipeline_state = NULL, updated_at = ? WHERE asset = ?"
+        return self._execute(sql, (time.time(), asset)) > 0
+
+    def assets(self) -> list[str]:
+        """Asset ids with a record, sorted."""
+        return [row[0] for row in self._query("SELECT asset FROM asset_state ORDER BY asset")]
+
+    def close(self) -> None:
+        """Close the connection (a checkpoint folds the WAL back); idempotent."""
+        with self._lock:
+            if self._conn is not None:
+                self._conn.close()
+                self._conn = None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()

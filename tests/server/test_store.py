@@ -1,0 +1,235 @@
+"""The SQLite state store: round trips, atomic commits, refusal of foreign files, threads."""
+
+from __future__ import annotations
+
+import math
+import sqlite3
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from gearwatch.server.store import (
+    APPLICATION_ID,
+    SCHEMA_VERSION,
+    AssetRecord,
+    SqliteStateStore,
+    StateStore,
+    StoreError,
+)
+
+
+def _state(marker: int) -> dict[str, Any]:
+    return {
+        "version": 1,
+        "revolutions": marker,
+        "detectors": {"optimal_filter": {"plugin": "optimal_filter", "learned": marker}},
+    }
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Iterator[SqliteStateStore]:
+    with SqliteStateStore(tmp_path / "state.sqlite") as s:
+        yield s
+
+
+def test_round_trip(store: SqliteStateStore) -> None:
+    store.commit("gearbox-01", 41, _state(7), revolutions=42)
+    record = store.load("gearbox-01")
+    assert isinstance(record, AssetRecord)
+    assert record.asset == "gearbox-01"
+    assert record.last_sequence == 41
+    assert record.pipeline_state == _state(7)
+    assert record.revolutions == 42
+    assert record.updated_at > 0
+    assert store.load("gearbox-02") is None
+
+
+def test_is_a_state_store(store: SqliteStateStore) -> None:
+    def use(s: StateStore) -> list[str]:
+        return s.assets()
+
+    assert use(store) == []
+
+
+def test_commit_replaces_the_record(store: SqliteStateStore) -> None:
+    store.commit("a", 1, _state(1), revolutions=2)
+    store.commit("a", 5, _state(2), revolutions=6)
+    record = store.load("a")
+    assert record is not None
+    assert (record.last_sequence, record.pipeline_state, record.revolutions) == (5, _state(2), 6)
+    assert store.assets() == ["a"]
+
+
+def test_nan_in_a_learning_state_round_trips(store: SqliteStateStore) -> None:
+    store.commit("a", 0, {"version": 1, "learning_scores": [1.0, float("nan")]}, revolutions=1)
+    record = store.load("a")
+    assert record is not None and record.pipeline_state is not None
+    assert math.isnan(record.pipeline_state["learning_scores"][1])
+
+
+def test_failed_commit_keeps_the_previous_record(store: SqliteStateStore) -> None:
+    store.commit("a", 3, _state(1), revolutions=4)
+    with pytest.raises(StoreError, match="not JSON-serialisable"):
+        store.commit("a", 4, {"version": 1, "bad": object()}, revolutions=5)
+    record = store.load("a")
+    assert record is not None
+    assert (record.last_sequence, record.pipeline_state, record.revolutions) == (3, _state(1), 4)
+
+
+def test_sequence_going_backwards_is_refused(store: SqliteStateStore) -> None:
+    store.commit("a", 10, _state(1), revolutions=11)
+    with pytest.raises(StoreError, match="below the committed 10"):
+        store.commit("a", 9, _state(2), revolutions=12)
+    record = store.load("a")
+    assert record is not None and record.pipeline_state == _state(1)
+    store.commit("a", 10, _state(3), revolutions=11)  # the same position may be rewritten
+
+
+@pytest.mark.parametrize(
+    ("asset", "sequence", "revolutions"),
+    [("", 0, 0), ("a", -1, 0), ("a", 0, -1), ("a", True, 0), ("a", 1.5, 0)],
+)
+def test_bad_commit_arguments(
+    store: SqliteStateStore, asset: str, sequence: Any, revolutions: Any
+) -> None:
+    with pytest.raises(StoreError):
+        store.commit(asset, sequence, _state(0), revolutions)
+
+
+def test_delete(store: SqliteStateStore) -> None:
+    store.commit("a", 1, _state(1), revolutions=1)
+    store.commit("b", 2, _state(2), revolutions=2)
+    assert store.delete("a") is True
+    assert store.delete("a") is False
+    assert store.load("a") is None
+    assert store.assets() == ["b"]
+
+
+def test_forget_state_keeps_position_and_life_revolutions(store: SqliteStateStore) -> None:
+    store.commit("a", 99, _state(1), revolutions=100)
+    assert store.forget_state("a") is True
+    assert store.forget_state("missing") is False
+    record = store.load("a")
+    assert record is not None
+    assert (record.last_sequence, record.pipeline_state, record.revolutions) == (99, None, 100)
+    store.commit("a", 100, _state(2), revolutions=101)
+
+
+def test_reopen_gives_the_same_data(tmp_path: Path) -> None:
+    path = tmp_path / "nested" / "folder" / "state.sqlite"
+    with SqliteStateStore(path) as store:
+        store.commit("a", 1, _state(1), revolutions=2)
+        store.commit("b", 7, _state(2), revolutions=8)
+        before = store.load_all()
+    with SqliteStateStore(path) as store:
+        assert store.load_all() == before
+        assert sorted(before) == ["a", "b"]
+
+
+def test_closed_store_raises(tmp_path: Path) -> None:
+    store = SqliteStateStore(tmp_path / "state.sqlite")
+    store.close()
+    store.close()
+    with pytest.raises(StoreError, match="closed"):
+        store.load("a")
+
+
+def test_wal_and_full_synchronous(store: SqliteStateStore) -> None:
+    conn = store._connection()
+    assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert conn.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+    assert conn.execute("PRAGMA application_id").fetchone()[0] == APPLICATION_ID
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
+
+
+def test_empty_file_becomes_a_store(tmp_path: Path) -> None:
+    path = tmp_path / "state.sqlite"
+    path.touch()
+    with SqliteStateStore(path) as store:
+        store.commit("a", 0, _state(0), revolutions=1)
+        assert store.assets() == ["a"]
+
+
+def test_foreign_sqlite_file_is_refused_and_left_alone(tmp_path: Path) -> None:
+    path = tmp_path / "state.sqlite"
+    conn = sqlite3.connect(path)
+    conn.execute("CREATE TABLE invoices (id INTEGER PRIMARY KEY, total REAL)")
+    conn.execute("INSERT INTO invoices (total) VALUES (12.5)")
+    conn.commit()
+    conn.close()
+    before = path.read_bytes()
+    with pytest.raises(StoreError, match="another application") as info:
+        SqliteStateStore(path)
+    assert str(path) in str(info.value)
+    assert "invoices" in str(info.value)
+    assert path.read_bytes() == before
+
+
+def test_text_file_is_refused_and_left_alone(tmp_path: Path) -> None:
+    path = tmp_path / "state.sqlite"
+    path.write_text("asset,sequence\ngearbox-01,41\n" * 200)
+    before = path.read_bytes()
+    with pytest.raises(StoreError, match="file is not a database") as info:
+        SqliteStateStore(path)
+    assert str(path) in str(info.value)
+    assert path.read_bytes() == before
+
+
+def test_newer_schema_version_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "state.sqlite"
+    with SqliteStateStore(path) as store:
+        store.commit("a", 1, _state(1), revolutions=2)
+    conn = sqlite3.connect(path)
+    conn.execute(f"PRAGMA user_version={SCHEMA_VERSION + 1}")
+    conn.close()
+    before = path.read_bytes()
+    with pytest.raises(StoreError, match=f"schema version {SCHEMA_VERSION + 1} is newer"):
+        SqliteStateStore(path)
+    assert path.read_bytes() == before
+
+
+def test_store_missing_its_table_is_damaged(tmp_path: Path) -> None:
+    path = tmp_path / "state.sqlite"
+    SqliteStateStore(path).close()
+    conn = sqlite3.connect(path)
+    conn.execute("DROP TABLE asset_state")
+    conn.close()
+    with pytest.raises(StoreError, match="damaged"):
+        SqliteStateStore(path)
+
+
+def test_folder_as_path_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(StoreError, match="not a regular file"):
+        SqliteStateStore(tmp_path)
+
+
+def test_concurrent_commits_from_threads_all_land(store: SqliteStateStore) -> None:
+    threads_count, commits = 8, 25
+    errors: list[BaseException] = []
+    start = threading.Barrier(threads_count)
+
+    def stream(index: int) -> None:
+        asset = f"gearbox-{index:02d}"
+        try:
+            start.wait()
+            for sequence in range(commits):
+                store.commit(asset, sequence, _state(sequence), revolutions=sequence + 1)
+                assert store.load(asset) is not None
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=stream, args=(i,)) for i in range(threads_count)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert errors == []
+    records = store.load_all()
+    assert sorted(records) == [f"gearbox-{i:02d}" for i in range(threads_count)]
+    for record in records.values():
+        assert record.last_sequence == commits - 1
+        assert record.pipeline_state == _state(commits - 1)
+        assert record.revolutions == commits
