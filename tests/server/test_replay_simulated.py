@@ -96,3 +96,24 @@ def test_compare_prints_the_table_with_first_alarms(
     assert alarms["optimal_filter"].endswith("day06.npy")
     assert alarms["optimal_filter_relative"].endswith(("day06.npy", "day07.npy"))
     assert (tmp_path / "table.md").read_text().strip() == table.strip()
+
+
+def test_relative_score_ignores_a_sensor_remount_the_absolute_one_flags(tmp_path: Path) -> None:
+    out = tmp_path / "remount"
+    assert main(["simulate", str(out), "--healthy", "--gain-step", "8", "1.15", "--quiet"]) == 0
+    files = sorted(str(p) for p in out.glob("day*.npy"))
+    rows_path = tmp_path / "rows.jsonl"
+    config = tmp_path / "pipeline.yaml"
+    config.write_text(
+        "detectors:\n  - optimal_filter\n"
+        "  - {name: optimal_filter_relative, plugin: optimal_filter, params: {relative: true}}\n"
+    )
+    assert main(["replay", *files, "--config", str(config), "--out", str(rows_path),
+                 "--quiet"]) == 0
+    flagged: dict[str, list[int]] = defaultdict(lambda: [0] * 12)
+    for line in rows_path.read_text().splitlines():
+        row = json.loads(line)
+        flagged[row["detector"]][files.index(row["file"])] += row["cdd"]
+    assert flagged["optimal_filter"][:7] == [0] * 7
+    assert min(flagged["optimal_filter"][7:]) >= 45  # of 50: the gain step reads as a fault
+    assert flagged["optimal_filter_relative"] == [0] * 12
