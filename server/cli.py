@@ -12,12 +12,13 @@ import logging
 import sys
 from collections.abc import Sequence
 
+from gearwatch.agent import cli as agent_cli
 from gearwatch.agent import simulate_cli
-from gearwatch.server import plugins_cli, replay_cli
+from gearwatch.server import admin_cli, demo, plugins_cli, replay_cli, server_cli
 
 __all__ = ["build_parser", "main"]
 
-_COMMANDS = (simulate_cli, replay_cli, plugins_cli)
+_COMMANDS = (demo, simulate_cli, replay_cli, plugins_cli, server_cli, agent_cli, admin_cli)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,6 +43,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     return int(args.func(args))
+
+
+def server_main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``gearwatch-server`` (the same as ``gearwatch server``)."""
+    return server_cli.main(argv)
 
 
 if __name__ == "__main__":

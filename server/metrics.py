@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata
 
@@ -206,6 +206,32 @@ class ResultsBoard:
                 values.learning_progress = ratio
                 values.errors = errors
 
+    def restore(
+        self,
+        asset: str,
+        latest: Mapping[str, Mapping[str, float | None]],
+        slots: Sequence[DetectorSlot],
+    ) -> None:
+        """Put back the last values stored with an asset's state, after a restart.
+
+        ``latest`` maps a detector to its last ``cdd``, ``score``, ``threshold``
+        and ``residual_variance`` (None when it has none), so S_d and C_dd are
+        exposed again before the first new frame arrives. Counters are untouched.
+        """
+        with self._lock:
+            entry = self._assets.setdefault(asset, _AssetValues())
+            for slot in slots:
+                values = entry.detectors.setdefault(slot.name, _DetectorValues())
+                values.learning_progress = slot.learning_progress
+                last = latest.get(slot.name)
+                if last is None:
+                    continue
+                values.cdd = int(last.get("cdd") or 0)
+                values.score = _float_or_nan(last.get("score"))
+                values.threshold = _float_or_nan(last.get("threshold"))
+                residual = last.get("residual_variance")
+                values.residual_variance = None if residual is None else float(residual)
+
     def reject(self, asset: str, reason: str) -> None:
         """Count one rejected frame of ``asset`` (served or not) for ``reason``."""
         with self._lock:
@@ -243,6 +269,10 @@ class ResultsBoard:
                 for name, e in self._assets.items()
             }
             return assets, self._agents
+
+
+def _float_or_nan(value: float | None) -> float:
+    return _NAN if value is None else float(value)
 
 
 def _apply(values: _DetectorValues, latest: _Latest) -> None:

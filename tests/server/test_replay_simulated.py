@@ -108,8 +108,9 @@ def test_relative_score_ignores_a_sensor_remount_the_absolute_one_flags(tmp_path
         "detectors:\n  - optimal_filter\n"
         "  - {name: optimal_filter_relative, plugin: optimal_filter, params: {relative: true}}\n"
     )
-    assert main(["replay", *files, "--config", str(config), "--out", str(rows_path),
-                 "--quiet"]) == 0
+    assert (
+        main(["replay", *files, "--config", str(config), "--out", str(rows_path), "--quiet"]) == 0
+    )
     flagged: dict[str, list[int]] = defaultdict(lambda: [0] * 12)
     for line in rows_path.read_text().splitlines():
         row = json.loads(line)

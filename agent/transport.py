@@ -1,0 +1,572 @@
+"""The agent's streaming client: batches revolutions to the server and keeps them until acked.
+
+The client opens one ``gearwatch.v1.Ingest/Stream`` (with call metadata
+``gearwatch-asset`` so a proxy can route it), sends the Hello, and learns from
+the Welcome the last sequence number the server has committed for the asset.
+Numbering resumes right after it (0 on a fresh server). Revolutions travel in
+batches of up to ``batch_revolutions``; a partial batch leaves once its oldest
+revolution has waited ``max_latency_seconds``.
+
+Every revolution stays in a bounded in-memory buffer until an Ack says it is
+committed (or rejected). When the buffer is full the source is paused, not
+dropped from: backpressure, logged. After a reconnect the Welcome says what
+the server committed meanwhile; the rest is sent again under the same
+sequence numbers, so the server applies each revolution once.
+
+Reconnects wait with jittered exponential backoff (0.2 s doubling to 10 s) and
+happen only for UNAVAILABLE, DEADLINE_EXCEEDED and RESOURCE_EXHAUSTED; any
+other status (INVALID_ARGUMENT, UNAUTHENTICATED, PERMISSION_DENIED, ...) is
+fatal. An outage longer than ``connect_timeout_seconds`` is fatal too.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from itertools import islice
+from typing import TYPE_CHECKING, cast
+
+import grpc
+import numpy as np
+
+from gearwatch.agent.sources import RevolutionBlock
+from gearwatch.v1 import ingest_pb2
+
+__all__ = [
+    "ASSET_METADATA_KEY",
+    "KEEPALIVE_OPTIONS",
+    "RETRYABLE",
+    "Backoff",
+    "ServerUnreachableError",
+    "StreamClient",
+    "TransportError",
+    "TransportResult",
+]
+
+log = logging.getLogger(__name__)
+
+ASSET_METADATA_KEY = "gearwatch-asset"
+"""Call metadata naming the stream's asset (the proto's file comment defines it)."""
+
+KEEPALIVE_OPTIONS: tuple[tuple[str, int], ...] = (
+    # Ping every 20 s even while idle (a slow source, a NAT that forgets quiet flows);
+    # the server accepts pings 10 s apart (gearwatch.server.grpc_service.KEEPALIVE_OPTIONS).
+    ("grpc.keepalive_time_ms", 20_000),
+    ("grpc.keepalive_timeout_ms", 10_000),
+    ("grpc.http2.max_pings_without_data", 0),
+    ("grpc.keepalive_permit_without_calls", 0),
+)
+"""Keepalive settings; they must agree with the server's (a test checks it)."""
+
+RETRYABLE = frozenset(
+    {
+        grpc.StatusCode.UNAVAILABLE,
+        grpc.StatusCode.DEADLINE_EXCEEDED,
+        grpc.StatusCode.RESOURCE_EXHAUSTED,
+    }
+)
+"""Status codes worth reconnecting for; every other one ends the agent."""
+
+_STREAM_PATH = "/{}/{}".format(ingest_pb2.DESCRIPTOR.services_by_name["Ingest"].full_name, "Stream")
+_REASONS = {
+    value.number: value.name.lower()
+    for value in ingest_pb2.Rejection.DESCRIPTOR.enum_types_by_name["Reason"].values
+}
+
+
+class TransportError(RuntimeError):
+    """The agent cannot go on: a fatal status, a refused asset, or a failing source."""
+
+    def __init__(self, message: str, code: grpc.StatusCode | None = None) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class ServerUnreachableError(TransportError):
+    """No working stream for longer than the connect timeout."""
+
+
+@dataclass(frozen=True)
+class TransportResult:
+    """What happened to the revolutions, counted once each (resends apart).
+
+    ``rejected`` counts per reason (the server's ``reason`` label), with one
+    example message per reason in ``examples``; ``unacknowledged`` is what was
+    still in the buffer when the run stopped (0 after a clean finish).
+    """
+
+    sent: int
+    resent: int
+    acknowledged: int
+    rejected: Mapping[str, int]
+    examples: Mapping[str, str]
+    reconnects: int
+    unacknowledged: int
+    next_sequence: int | None
+
+    @property
+    def rejected_total(self) -> int:
+        """All rejected revolutions."""
+        return sum(self.rejected.values())
+
+
+@dataclass(frozen=True)
+class Backoff:
+    """Jittered exponential backoff: attempt ``n`` waits in ``[d/2, d]``, ``d = base·2ⁿ ≤ cap``.
+
+    Half the delay is random so that agents cut off together do not return together.
+    """
+
+    base: float = 0.2
+    cap: float = 10.0
+    rng: random.Random = field(default_factory=random.Random, compare=False)
+
+    def delay(self, attempt: int) -> float:
+        """Seconds to wait before reconnect attempt ``attempt`` (0 is the first retry)."""
+        ceiling = min(self.cap, self.base * 2.0 ** min(attempt, 32))
+        return ceiling / 2 + self.rng.uniform(0, ceiling / 2)
+
+
+@dataclass
+class _Entry:
+    samples: bytes
+    samples_per_rev: int
+    timestamp_ns: int
+    speed_rpm: float | None
+    enqueued: float
+    sequence: int | None = None
+
+    def to_proto(self, asset: str) -> ingest_pb2.Frame:
+        assert self.sequence is not None
+        return ingest_pb2.Frame(
+            asset=asset,
+            sequence=self.sequence,
+            samples_per_rev=self.samples_per_rev,
+            timestamp_unix_nano=self.timestamp_ns,
+            speed_rpm=self.speed_rpm,
+            samples=self.samples,
+        )
+
+
+class _Buffer:
+    """Unacknowledged revolutions, oldest first; the first ``_sent`` went out on this stream.
+
+    Sequence numbers are given when a revolution is first sent (only then is the
+    server's position known) and never change after that.
+    """
+
+    def __init__(self, asset: str, capacity: int) -> None:
+        self.asset = asset
+        self.capacity = capacity
+        self.cond = threading.Condition()
+        self._entries: deque[_Entry] = deque()
+        self._sent = 0
+        self._next: int | None = None
+        self._generation = 0
+        self._welcomed = False
+        self._source_done = False
+        self._in_flight: deque[int] = deque()  # last sequence of each unacked batch
+        self.counts: Counter[str] = Counter()
+        self.rejected: Counter[str] = Counter()
+        self.examples: dict[str, str] = {}
+
+    def put(self, entry: _Entry, stopping: threading.Event) -> bool:
+        """Append ``entry``, waiting while full; ``False`` if stopped meanwhile."""
+        with self.cond:
+            if len(self._entries) >= self.capacity and not stopping.is_set():
+                log.warning(
+                    "asset %s: %d revolutions unacknowledged (buffer full): source paused",
+                    self.asset,
+                    len(self._entries),
+                )
+                while len(self._entries) >= self.capacity and not stopping.is_set():
+                    self.cond.wait(0.5)
+                log.info("asset %s: buffer has room again: source resumed", self.asset)
+            if stopping.is_set():
+                return False
+            self._entries.append(entry)
+            self.cond.notify_all()
+            return True
+
+    def finish_source(self) -> None:
+        with self.cond:
+            self._source_done = True
+            self.cond.notify_all()
+
+    @property
+    def finished(self) -> bool:
+        with self.cond:
+            return self._source_done and not self._entries
+
+    def open(self) -> int:
+        """Start a new stream: the old one's request generator stops."""
+        with self.cond:
+            self._generation += 1
+            self._welcomed = False
+            self.cond.notify_all()
+            return self._generation
+
+    def close(self, generation: int) -> None:
+        with self.cond:
+            if generation == self._generation:
+                self._generation += 1
+                self._welcomed = False
+                self.cond.notify_all()
+
+    def welcome(self, position: ingest_pb2.AssetPosition | None) -> None:
+        """Drop what the server committed, resume numbering after it, resend the rest."""
+        with self.cond:
+            committed = position.committed_sequence if position and position.has_committed else None
+            while self._entries and self._entries[0].sequence is not None:
+                seq = self._entries[0].sequence
+                if committed is None or seq > committed:
+                    break
+                self._entries.popleft()
+                self.counts["acknowledged"] += 1
+            start = 0 if committed is None else committed + 1
+            if self._next is None or start > self._next:
+                if self._next is not None:
+                    log.warning("asset %s: server is at %d, ahead of this agent", self.asset, start)
+                self._next = start
+            self._sent = 0
+            self._in_flight.clear()
+            self._welcomed = True
+            self.cond.notify_all()
+
+    def ack(self, ack: ingest_pb2.Ack) -> None:
+        """Forget every revolution the Ack commits or rejects."""
+        committed: int | None = None
+        for position in ack.committed:
+            if position.asset == self.asset and position.has_committed:
+                committed = position.committed_sequence
+        rejected = {r.sequence: r for r in ack.rejections if r.asset == self.asset}
+        with self.cond:
+            upto = self._in_flight.popleft() if self._in_flight else -1
+            while self._entries and self._entries[0].sequence is not None:
+                seq = self._entries[0].sequence
+                if seq in rejected:
+                    r = rejected[seq]
+                    self._reject(_REASONS.get(r.reason, f"reason_{r.reason}"), seq, r.message)
+                elif committed is not None and seq <= committed:
+                    self.counts["acknowledged"] += 1
+                elif seq <= upto:  # the server broke the contract: never wait for it
+                    self._reject("unaccounted", seq, "neither committed nor rejected in its ack")
+                else:
+                    break
+                self._entries.popleft()
+                self._sent = max(0, self._sent - 1)
+            self.cond.notify_all()
+
+    def _reject(self, reason: str, sequence: int, message: str) -> None:
+        self.rejected[reason] += 1
+        if self.rejected[reason] <= 3:
+            log.warning(
+                "asset %s: frame %d rejected (%s): %s", self.asset, sequence, reason, message
+            )
+        self.examples.setdefault(reason, message)
+
+    def take(
+        self, generation: int, most: int, latency: float, max_bytes: int
+    ) -> list[_Entry] | None:
+        """The next batch for stream ``generation``, waiting for it; ``None`` ends the stream.
+
+        A batch leaves full (``most`` revolutions, fewer if they would not fit in
+        ``max_bytes``), or partial once its oldest revolution waited ``latency``
+        seconds, or partial when the source has ended.
+        """
+        with self.cond:
+            while generation == self._generation:
+                if self._welcomed:
+                    unsent = len(self._entries) - self._sent
+                    if unsent == 0 and self._source_done and not self._entries:
+                        return None
+                    wait = 1.0
+                    if unsent:
+                        oldest = self._entries[self._sent]
+                        most = max(1, min(most, max_bytes // (len(oldest.samples) + 64)))
+                        age = time.monotonic() - oldest.enqueued
+                        if unsent >= most or self._source_done or age >= latency:
+                            return self._number(min(most, unsent))
+                        wait = latency - age
+                    self.cond.wait(wait)
+                else:
+                    self.cond.wait(1.0)
+            return None
+
+    def _number(self, count: int) -> list[_Entry]:
+        assert self._next is not None
+        batch = list(islice(self._entries, self._sent, self._sent + count))
+        for entry in batch:
+            if entry.sequence is None:
+                entry.sequence = self._next
+                self._next += 1
+                self.counts["sent"] += 1
+            else:
+                self.counts["resent"] += 1
+        self._sent += count
+        last = batch[-1].sequence
+        assert last is not None
+        self._in_flight.append(last)
+        return batch
+
+    def result(self, reconnects: int) -> TransportResult:
+        with self.cond:
+            return TransportResult(
+                sent=self.counts["sent"],
+                resent=self.counts["resent"],
+                acknowledged=self.counts["acknowledged"],
+                rejected=dict(self.rejected),
+                examples=dict(self.examples),
+                reconnects=reconnects,
+                unacknowledged=len(self._entries),
+                next_sequence=self._next,
+            )
+
+
+if TYPE_CHECKING:  # grpc's classes are generic only in the grpc-stubs
+    _Stream = grpc.StreamStreamMultiCallable[ingest_pb2.AgentMessage, ingest_pb2.ServerMessage]
+
+
+class _HandshakeTimeoutError(Exception):
+    """The server accepted the connection but sent no Welcome in time."""
+
+
+class StreamClient:
+    """Streams one asset's revolutions to a gearwatch server until the source ends.
+
+    Parameters
+    ----------
+    target : str
+        ``HOST:PORT`` (or any gRPC target).
+    asset : str
+        The asset id.
+    agent_id : str
+        Names this agent in the server's log.
+    batch_revolutions : int
+        Revolutions per message at most.
+    max_latency_seconds : float
+        How long a revolution may wait for its batch to fill.
+    max_buffer_revolutions : int
+        Unacknowledged revolutions kept; when full the source waits.
+    connect_timeout_seconds : float or None
+        Longest outage (or first connection) before giving up; ``None``: never.
+    handshake_timeout_seconds : float
+        How long a connected server may take to send the Welcome.
+    max_message_bytes : int
+        Batches are cut below this (the server's default limit is 4 MiB).
+    backoff : Backoff
+        Delays between reconnect attempts.
+    """
+
+    def __init__(
+        self,
+        target: str,
+        asset: str,
+        *,
+        agent_id: str = "",
+        batch_revolutions: int = 16,
+        max_latency_seconds: float = 0.5,
+        max_buffer_revolutions: int = 4096,
+        connect_timeout_seconds: float | None = 30.0,
+        handshake_timeout_seconds: float = 10.0,
+        max_message_bytes: int = 4 * 1024 * 1024,
+        backoff: Backoff | None = None,
+    ) -> None:
+        if batch_revolutions < 1 or max_buffer_revolutions < batch_revolutions:
+            raise ValueError("need 1 <= batch_revolutions <= max_buffer_revolutions")
+        self.target = target
+        self.asset = asset
+        self.agent_id = agent_id
+        self._batch = batch_revolutions
+        self._latency = max_latency_seconds
+        self._buffer = _Buffer(asset, max_buffer_revolutions)
+        self._connect_timeout = connect_timeout_seconds
+        self._handshake_timeout = handshake_timeout_seconds
+        self._max_bytes = max_message_bytes
+        self._limit = max_message_bytes  # lowered to the server's limit by the Welcome
+        self._backoff = backoff or Backoff()
+        self._stopping = threading.Event()
+        self._aborting = threading.Event()
+        self._source_error: BaseException | None = None
+        self._reconnects = 0
+        self._welcomes = 0
+        self._cancel: Callable[[], object] | None = None
+
+    def stop(self) -> None:
+        """Stop reading the source; `run` returns once the buffer is acknowledged."""
+        self._stopping.set()
+        self._buffer.finish_source()
+
+    def abort(self) -> None:
+        """Stop now: cancel the stream; `run` returns with what is unacknowledged."""
+        self.stop()
+        self._aborting.set()
+        cancel = self._cancel
+        if cancel is not None:
+            cancel()
+
+    def result(self) -> TransportResult:
+        """The counts so far."""
+        return self._buffer.result(self._reconnects)
+
+    def run(self, blocks: Iterable[RevolutionBlock]) -> TransportResult:
+        """Stream ``blocks`` and return once every revolution is acknowledged or rejected.
+
+        Raises
+        ------
+        TransportError
+            On a fatal status, a refused asset, or an exception from the source.
+        ServerUnreachableError
+            When no stream works for ``connect_timeout_seconds``.
+        """
+        producer = threading.Thread(
+            target=self._produce, args=(blocks,), name=f"source-{self.asset}", daemon=True
+        )
+        producer.start()
+        try:
+            self._connect_loop()
+        finally:
+            self._stopping.set()
+        if self._source_error is not None:
+            raise TransportError(f"source failed: {self._source_error}") from self._source_error
+        return self.result()
+
+    def _produce(self, blocks: Iterable[RevolutionBlock]) -> None:
+        try:
+            for block in blocks:
+                raw = np.ascontiguousarray(block.samples, dtype="<f4")
+                stamps = np.rint(np.asarray(block.timestamps) * 1e9).astype(np.int64)
+                for row, stamp in zip(raw, stamps, strict=True):
+                    entry = _Entry(
+                        row.tobytes(), row.shape[0], int(stamp), block.speed_rpm, time.monotonic()
+                    )
+                    if not self._buffer.put(entry, self._stopping):
+                        return
+                if self._stopping.is_set():
+                    return
+        except Exception as exc:
+            log.exception("asset %s: source failed", self.asset)
+            self._source_error = exc
+        finally:
+            self._buffer.finish_source()
+
+    def _done(self) -> bool:
+        return self._buffer.finished or self._source_error is not None or self._aborting.is_set()
+
+    def _connect_loop(self) -> None:
+        attempt = 0
+        outage_start = time.monotonic()
+        while not self._done():
+            welcomes = self._welcomes
+            try:
+                self._stream_once()
+                reason = "the server ended the stream"
+            except grpc.RpcError as err:
+                code = err.code()
+                if self._aborting.is_set():
+                    return
+                if code not in RETRYABLE:
+                    raise TransportError(
+                        f"{self.target}: {code.name}: {err.details()}", code
+                    ) from None
+                reason = f"{code.name}: {err.details()}"
+            except _HandshakeTimeoutError:
+                reason = f"no Welcome within {self._handshake_timeout:g} s"
+            if self._done():
+                return
+            if self._welcomes != welcomes:
+                attempt, outage_start = 0, time.monotonic()
+            delay = self._backoff.delay(attempt)
+            attempt += 1
+            down = time.monotonic() - outage_start
+            if self._connect_timeout is not None and down + delay > self._connect_timeout:
+                raise ServerUnreachableError(
+                    f"cannot stream to {self.target} for {self._connect_timeout:g} s: {reason}",
+                    grpc.StatusCode.UNAVAILABLE,
+                )
+            log.warning("asset %s: %s; reconnecting in %.2f s", self.asset, reason, delay)
+            self._reconnects += 1
+            self._aborting.wait(delay)
+
+    def _stream_once(self) -> None:
+        """One stream, from the Hello until it ends."""
+        generation = self._buffer.open()
+        welcomed = threading.Event()
+        timed_out = threading.Event()
+        with grpc.insecure_channel(self.target, options=self._channel_options()) as channel:
+            stream: _Stream = channel.stream_stream(
+                _STREAM_PATH,
+                request_serializer=ingest_pb2.AgentMessage.SerializeToString,
+                response_deserializer=ingest_pb2.ServerMessage.FromString,
+            )
+            call = stream(self._requests(generation), metadata=((ASSET_METADATA_KEY, self.asset),))
+            cancel = cast(Callable[[], object], call.cancel)
+
+            def expire() -> None:
+                if not welcomed.is_set():
+                    timed_out.set()
+                    cancel()
+
+            timer = threading.Timer(self._handshake_timeout, expire)
+            timer.daemon = True
+            timer.start()
+            self._cancel = cancel
+            try:
+                for message in call:
+                    if message.WhichOneof("kind") == "welcome":
+                        self._on_welcome(message.welcome)
+                        welcomed.set()
+                    elif message.WhichOneof("kind") == "ack":
+                        self._buffer.ack(message.ack)
+            except grpc.RpcError:
+                if timed_out.is_set():
+                    raise _HandshakeTimeoutError from None
+                raise
+            finally:
+                self._cancel = None
+                timer.cancel()
+                self._buffer.close(generation)
+
+    def _channel_options(self) -> list[tuple[str, int]]:
+        return [
+            ("grpc.max_send_message_length", self._max_bytes),
+            ("grpc.max_receive_message_length", self._max_bytes),
+            *KEEPALIVE_OPTIONS,
+        ]
+
+    def _on_welcome(self, welcome: ingest_pb2.Welcome) -> None:
+        if self.asset in welcome.refused_assets:
+            raise TransportError(
+                f"{self.target} refuses asset {self.asset!r} (not configured on the server)",
+                grpc.StatusCode.NOT_FOUND,
+            )
+        position = next((p for p in welcome.positions if p.asset == self.asset), None)
+        self._buffer.welcome(position)
+        self._limit = min(self._max_bytes, welcome.max_message_bytes or self._max_bytes)
+        self._welcomes += 1
+        log.info(
+            "asset %s: connected to %s, committed %s",
+            self.asset,
+            self.target,
+            position.committed_sequence if position and position.has_committed else "nothing",
+        )
+
+    def _requests(self, generation: int) -> Iterator[ingest_pb2.AgentMessage]:
+        yield ingest_pb2.AgentMessage(
+            hello=ingest_pb2.Hello(
+                assets=[self.asset],
+                agent_id=self.agent_id,
+                protocol_version=ingest_pb2.PROTOCOL_VERSION_1,
+            )
+        )
+        while True:
+            batch = self._buffer.take(generation, self._batch, self._latency, self._limit - 1024)
+            if batch is None:
+                return
+            frames = [entry.to_proto(self.asset) for entry in batch]
+            yield ingest_pb2.AgentMessage(batch=ingest_pb2.FrameBatch(frames=frames))

@@ -1,0 +1,57 @@
+# gearwatch-agent configuration: one agent streams one asset (gearbox) to a server.
+#   gearwatch-agent --config configs/agent.example.yaml
+# Options on the command line override these keys (see gearwatch-agent --help).
+
+# The server's gRPC address (HOST:PORT, or a gRPC target such as unix:/run/gw.sock).
+server: localhost:50051
+
+# The asset id: 1-128 letters, digits and ._:- (it becomes the `asset` metric label).
+asset: gearbox-1
+
+# Names this agent in the server's log (host name, unit serial). Optional.
+agent_id: edge-01
+
+# Where revolutions come from. `type` picks the source; the other keys are its own.
+source:
+  type: simulator
+  # Simulated days pass with the revolutions produced: 2000 revolutions per day
+  # runs a 12-day life in 24,000 revolutions.
+  revolutions_per_day: 2000
+  # Revolutions per second: `realtime` (framing.rpm / 60), `max` (as fast as the
+  # server acknowledges) or a number.
+  rate: max
+  # The simulated gearbox develops a tooth spall on this day (null: healthy for ever).
+  spall_onset_day: 6.0
+  seed: 0
+  # Stop after this many revolutions (omit to run until stopped).
+  max_revolutions: 24000
+
+# A recording replayed instead (same loaders and framing as `gearwatch replay`):
+# source:
+#   type: file            # or `tacho`, which also needs tacho_channel
+#   paths: [runs/day01.npy, runs/day02.npy]
+#   channel: 0            # 0-based vibration column
+#   tacho_channel: 1      # 0-based once-per-revolution pulse column (tacho framing)
+#   rate: realtime        # pace at the shaft speed; `max` as fast as acknowledged
+
+# How revolutions are cut. Angular data needs only samples_per_rev; time-sampled
+# data also its rate fs (Hz) and either a constant rpm or a tacho channel.
+framing:
+  samples_per_rev: 1200
+  fs: null
+  rpm: 1000
+
+# Revolutions per message, and how long (seconds) a revolution may wait for its
+# batch to fill. Batching divides gRPC's per-message cost.
+batch:
+  revolutions: 16
+  max_latency_seconds: 0.5
+
+# Unacknowledged revolutions kept in memory (about 4.8 kB each at 1200 samples).
+# When full, the source is paused until the server acknowledges (nothing is dropped).
+buffer:
+  max_revolutions: 4096
+
+# How long (seconds) the server may stay unreachable, at start or later, before the
+# agent gives up with exit status 3. null retries for ever.
+connect_timeout_seconds: 30

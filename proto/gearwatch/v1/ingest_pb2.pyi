@@ -1,0 +1,169 @@
+from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class ProtocolVersion(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    PROTOCOL_VERSION_UNSPECIFIED: _ClassVar[ProtocolVersion]
+    PROTOCOL_VERSION_1: _ClassVar[ProtocolVersion]
+PROTOCOL_VERSION_UNSPECIFIED: ProtocolVersion
+PROTOCOL_VERSION_1: ProtocolVersion
+
+class AgentMessage(_message.Message):
+    __slots__ = ("hello", "batch")
+    HELLO_FIELD_NUMBER: _ClassVar[int]
+    BATCH_FIELD_NUMBER: _ClassVar[int]
+    hello: Hello
+    batch: FrameBatch
+    def __init__(self, hello: _Optional[_Union[Hello, _Mapping]] = ..., batch: _Optional[_Union[FrameBatch, _Mapping]] = ...) -> None: ...
+
+class Hello(_message.Message):
+    __slots__ = ("assets", "agent_id", "protocol_version")
+    ASSETS_FIELD_NUMBER: _ClassVar[int]
+    AGENT_ID_FIELD_NUMBER: _ClassVar[int]
+    PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
+    assets: _containers.RepeatedScalarFieldContainer[str]
+    agent_id: str
+    protocol_version: int
+    def __init__(self, assets: _Optional[_Iterable[str]] = ..., agent_id: _Optional[str] = ..., protocol_version: _Optional[int] = ...) -> None: ...
+
+class FrameBatch(_message.Message):
+    __slots__ = ("frames",)
+    FRAMES_FIELD_NUMBER: _ClassVar[int]
+    frames: _containers.RepeatedCompositeFieldContainer[Frame]
+    def __init__(self, frames: _Optional[_Iterable[_Union[Frame, _Mapping]]] = ...) -> None: ...
+
+class Frame(_message.Message):
+    __slots__ = ("asset", "sequence", "samples_per_rev", "timestamp_unix_nano", "speed_rpm", "samples")
+    ASSET_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    SAMPLES_PER_REV_FIELD_NUMBER: _ClassVar[int]
+    TIMESTAMP_UNIX_NANO_FIELD_NUMBER: _ClassVar[int]
+    SPEED_RPM_FIELD_NUMBER: _ClassVar[int]
+    SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    asset: str
+    sequence: int
+    samples_per_rev: int
+    timestamp_unix_nano: int
+    speed_rpm: float
+    samples: bytes
+    def __init__(self, asset: _Optional[str] = ..., sequence: _Optional[int] = ..., samples_per_rev: _Optional[int] = ..., timestamp_unix_nano: _Optional[int] = ..., speed_rpm: _Optional[float] = ..., samples: _Optional[bytes] = ...) -> None: ...
+
+class ServerMessage(_message.Message):
+    __slots__ = ("welcome", "ack")
+    WELCOME_FIELD_NUMBER: _ClassVar[int]
+    ACK_FIELD_NUMBER: _ClassVar[int]
+    welcome: Welcome
+    ack: Ack
+    def __init__(self, welcome: _Optional[_Union[Welcome, _Mapping]] = ..., ack: _Optional[_Union[Ack, _Mapping]] = ...) -> None: ...
+
+class AssetPosition(_message.Message):
+    __slots__ = ("asset", "has_committed", "committed_sequence")
+    ASSET_FIELD_NUMBER: _ClassVar[int]
+    HAS_COMMITTED_FIELD_NUMBER: _ClassVar[int]
+    COMMITTED_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    asset: str
+    has_committed: bool
+    committed_sequence: int
+    def __init__(self, asset: _Optional[str] = ..., has_committed: _Optional[bool] = ..., committed_sequence: _Optional[int] = ...) -> None: ...
+
+class Welcome(_message.Message):
+    __slots__ = ("positions", "refused_assets", "protocol_version", "max_message_bytes")
+    POSITIONS_FIELD_NUMBER: _ClassVar[int]
+    REFUSED_ASSETS_FIELD_NUMBER: _ClassVar[int]
+    PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
+    MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    positions: _containers.RepeatedCompositeFieldContainer[AssetPosition]
+    refused_assets: _containers.RepeatedScalarFieldContainer[str]
+    protocol_version: int
+    max_message_bytes: int
+    def __init__(self, positions: _Optional[_Iterable[_Union[AssetPosition, _Mapping]]] = ..., refused_assets: _Optional[_Iterable[str]] = ..., protocol_version: _Optional[int] = ..., max_message_bytes: _Optional[int] = ...) -> None: ...
+
+class Ack(_message.Message):
+    __slots__ = ("committed", "rejections")
+    COMMITTED_FIELD_NUMBER: _ClassVar[int]
+    REJECTIONS_FIELD_NUMBER: _ClassVar[int]
+    committed: _containers.RepeatedCompositeFieldContainer[AssetPosition]
+    rejections: _containers.RepeatedCompositeFieldContainer[Rejection]
+    def __init__(self, committed: _Optional[_Iterable[_Union[AssetPosition, _Mapping]]] = ..., rejections: _Optional[_Iterable[_Union[Rejection, _Mapping]]] = ...) -> None: ...
+
+class Rejection(_message.Message):
+    __slots__ = ("asset", "sequence", "reason", "message")
+    class Reason(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        REASON_UNSPECIFIED: _ClassVar[Rejection.Reason]
+        WRONG_LENGTH: _ClassVar[Rejection.Reason]
+        NON_FINITE: _ClassVar[Rejection.Reason]
+        BAD_BYTE_COUNT: _ClassVar[Rejection.Reason]
+        SEQUENCE_BACKWARDS: _ClassVar[Rejection.Reason]
+        UNKNOWN_ASSET: _ClassVar[Rejection.Reason]
+        ASSET_NOT_IN_HELLO: _ClassVar[Rejection.Reason]
+    REASON_UNSPECIFIED: Rejection.Reason
+    WRONG_LENGTH: Rejection.Reason
+    NON_FINITE: Rejection.Reason
+    BAD_BYTE_COUNT: Rejection.Reason
+    SEQUENCE_BACKWARDS: Rejection.Reason
+    UNKNOWN_ASSET: Rejection.Reason
+    ASSET_NOT_IN_HELLO: Rejection.Reason
+    ASSET_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    asset: str
+    sequence: int
+    reason: Rejection.Reason
+    message: str
+    def __init__(self, asset: _Optional[str] = ..., sequence: _Optional[int] = ..., reason: _Optional[_Union[Rejection.Reason, str]] = ..., message: _Optional[str] = ...) -> None: ...
+
+class RelearnRequest(_message.Message):
+    __slots__ = ("asset",)
+    ASSET_FIELD_NUMBER: _ClassVar[int]
+    asset: str
+    def __init__(self, asset: _Optional[str] = ...) -> None: ...
+
+class RelearnResponse(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class StatusRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class StatusResponse(_message.Message):
+    __slots__ = ("assets",)
+    ASSETS_FIELD_NUMBER: _ClassVar[int]
+    assets: _containers.RepeatedCompositeFieldContainer[AssetStatus]
+    def __init__(self, assets: _Optional[_Iterable[_Union[AssetStatus, _Mapping]]] = ...) -> None: ...
+
+class AssetStatus(_message.Message):
+    __slots__ = ("asset", "has_committed", "committed_sequence", "revolutions", "detectors")
+    ASSET_FIELD_NUMBER: _ClassVar[int]
+    HAS_COMMITTED_FIELD_NUMBER: _ClassVar[int]
+    COMMITTED_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    REVOLUTIONS_FIELD_NUMBER: _ClassVar[int]
+    DETECTORS_FIELD_NUMBER: _ClassVar[int]
+    asset: str
+    has_committed: bool
+    committed_sequence: int
+    revolutions: int
+    detectors: _containers.RepeatedCompositeFieldContainer[DetectorStatus]
+    def __init__(self, asset: _Optional[str] = ..., has_committed: _Optional[bool] = ..., committed_sequence: _Optional[int] = ..., revolutions: _Optional[int] = ..., detectors: _Optional[_Iterable[_Union[DetectorStatus, _Mapping]]] = ...) -> None: ...
+
+class DetectorStatus(_message.Message):
+    __slots__ = ("name", "phase", "learning_progress", "threshold", "cdd")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    PHASE_FIELD_NUMBER: _ClassVar[int]
+    LEARNING_PROGRESS_FIELD_NUMBER: _ClassVar[int]
+    THRESHOLD_FIELD_NUMBER: _ClassVar[int]
+    CDD_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    phase: str
+    learning_progress: float
+    threshold: float
+    cdd: int
+    def __init__(self, name: _Optional[str] = ..., phase: _Optional[str] = ..., learning_progress: _Optional[float] = ..., threshold: _Optional[float] = ..., cdd: _Optional[int] = ...) -> None: ...

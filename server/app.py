@@ -1,0 +1,138 @@
+"""The server process: state store, metrics endpoint, ingest and gRPC, started and stopped together.
+
+Start order follows the data: the store first (a damaged state file must stop
+the server before it accepts a frame), then the metrics endpoint, the ingest
+that restores every asset's baseline, and last the gRPC port. Stop order is
+the reverse, after health turns NOT_SERVING and open batches are committed.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from types import FrameType
+
+import grpc
+from grpc_health.v1 import health
+from prometheus_client import CollectorRegistry
+
+from gearwatch.server.config import ServerConfig, split_host_port
+from gearwatch.server.grpc_service import build_grpc_server, shutdown
+from gearwatch.server.ingest import Ingest
+from gearwatch.server.metrics import ServerMetrics
+from gearwatch.server.metrics_http import MetricsHttpServer, start_metrics_http
+from gearwatch.server.plugin_host import PluginHost
+from gearwatch.server.store import SqliteStateStore
+
+__all__ = ["ServerApp", "serve_until_signalled"]
+
+log = logging.getLogger(__name__)
+
+
+class ServerApp:
+    """A gearwatch server, in-process (the CLI, the demo and tests use it alike).
+
+    Parameters
+    ----------
+    config : ServerConfig
+        Addresses, state file, pipelines.
+    registry : CollectorRegistry or None
+        Metrics registry; None makes a fresh one with the process collectors.
+    host : PluginHost or None
+        Detector plugins; None loads the installed ones.
+    """
+
+    def __init__(
+        self,
+        config: ServerConfig,
+        *,
+        registry: CollectorRegistry | None = None,
+        host: PluginHost | None = None,
+    ) -> None:
+        self.config = config
+        self._registry = registry
+        self._host = host
+        self._started = False
+        self.ingest: Ingest | None = None
+        self.grpc_port = 0
+        self.metrics_port = 0
+        self._grpc: grpc.Server | None = None
+        self._health: health.HealthServicer | None = None
+        self._http: MetricsHttpServer | None = None
+        self._store: SqliteStateStore | None = None
+
+    def start(self) -> ServerApp:
+        """Open the store, restore the assets, and start serving; returns ``self``."""
+        self._store = SqliteStateStore(self.config.state.path)
+        try:
+            metrics = ServerMetrics(self._registry)
+            self._http, self.metrics_port = start_metrics_http(
+                self.config.metrics.listen, metrics.registry, version=metrics.version
+            )
+            self.ingest = Ingest(self.config, self._store, metrics, self._host or PluginHost())
+            grpc_config = self.config.grpc
+            self._grpc, self._health, self.grpc_port = build_grpc_server(
+                self.ingest,
+                self.ingest,
+                grpc_config.listen,
+                max_workers=grpc_config.max_workers,
+                max_streams=grpc_config.max_streams,
+                max_message_bytes=grpc_config.max_message_bytes,
+            )
+            self._grpc.start()
+        except BaseException:
+            self.stop(grace=0.0)
+            raise
+        self._started = True
+        log.info(
+            "gearwatch server: gRPC on port %d, metrics on port %d, state %s",
+            self.grpc_port,
+            self.metrics_port,
+            self.config.state.path,
+        )
+        return self
+
+    def stop(self, grace: float = 5.0) -> None:
+        """Stop serving (health NOT_SERVING, commit open batches), close the store; idempotent."""
+        if self._grpc is not None and self._health is not None:
+            shutdown(self._grpc, self._health, grace)
+            self._grpc = None
+        if self._http is not None:
+            self._http.stop()
+            self._http = None
+        if self._store is not None:
+            self._store.close()
+            self._store = None
+        self._started = False
+
+    def __enter__(self) -> ServerApp:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def serve_until_signalled(app: ServerApp, *, grace: float = 10.0) -> None:
+    """Run ``app`` until SIGTERM or SIGINT, then shut it down gracefully."""
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        log.warning("gearwatch server: %s received, shutting down", signal.Signals(signum).name)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        app.start()
+        metrics_host, _ = split_host_port(app.config.metrics.listen)
+        print(
+            f"gearwatch server: gRPC {app.config.grpc.listen} (port {app.grpc_port}), "
+            f"metrics http://{metrics_host}:{app.metrics_port}/metrics, "
+            f"state {app.config.state.path}",
+            flush=True,
+        )
+        stop.wait()
+    finally:
+        app.stop(grace)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

@@ -1,0 +1,360 @@
+"""Decoding and validating the frames an agent streams, and the sink that applies them.
+
+Every frame is checked before it can touch detector state: its byte count, its
+revolution length against the asset's established one, every sample finite,
+and its sequence number above the last one seen or committed. A frame that
+fails is turned into a `Rejection` with a `RejectReason` (the ``reason`` label
+of ``gearwatch_frames_rejected_total``); the stream goes on. What passes
+becomes a `ValidFrame` for the `FrameSink`, which runs the detectors and
+commits. The gRPC servicer (`gearwatch.server.grpc_service`) only wires the two.
+
+Examples
+--------
+>>> import numpy as np
+>>> from gearwatch.v1 import ingest_pb2
+>>> raw = np.zeros(4, dtype="<f4").tobytes()
+>>> frame = ingest_pb2.Frame(asset="gb1", sequence=0, samples_per_rev=4, samples=raw)
+>>> decode_frame(frame, expected_samples_per_rev=None, last_sequence=None).samples.shape
+(4,)
+>>> decode_frame(frame, expected_samples_per_rev=8, last_sequence=None).reason
+<RejectReason.WRONG_LENGTH: 'wrong_length'>
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import re
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gearwatch.v1 import ingest_pb2
+
+__all__ = [
+    "ASSET_METADATA_KEY",
+    "MAX_SAMPLES_PER_REV",
+    "PROTOCOL_VERSION",
+    "FrameSink",
+    "HelloInfo",
+    "ProtocolError",
+    "RejectReason",
+    "Rejection",
+    "StreamValidator",
+    "ValidFrame",
+    "check_asset_id",
+    "decode_frame",
+    "parse_hello",
+]
+
+PROTOCOL_VERSION = int(ingest_pb2.PROTOCOL_VERSION_1)
+"""The protocol version this server speaks (a ``gearwatch.v1.ProtocolVersion``)."""
+
+ASSET_METADATA_KEY = "gearwatch-asset"
+"""Call metadata naming the stream's first asset, so a proxy can route without parsing."""
+
+MAX_SAMPLES_PER_REV = 1 << 20
+"""The longest revolution accepted (4 MiB of float32): anything longer is a corrupt header."""
+
+_ASSET_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$")
+
+
+class RejectReason(enum.StrEnum):
+    """Why a frame was rejected; the value is the ``reason`` metric label.
+
+    Each member has a ``gearwatch.v1.Rejection.Reason`` of the same upper-case
+    name, so the wire and the metrics say the same thing.
+    """
+
+    WRONG_LENGTH = "wrong_length"
+    NON_FINITE = "non_finite"
+    BAD_BYTE_COUNT = "bad_byte_count"
+    SEQUENCE_BACKWARDS = "sequence_backwards"
+    UNKNOWN_ASSET = "unknown_asset"
+    ASSET_NOT_IN_HELLO = "asset_not_in_hello"
+
+
+@dataclass(frozen=True)
+class ValidFrame:
+    """One decoded revolution that passed every check.
+
+    Attributes
+    ----------
+    asset : str
+        The asset id.
+    sequence : int
+        The per-asset sequence number.
+    timestamp : float
+        When the revolution ended, in Unix seconds.
+    speed_rpm : float or None
+        Shaft speed in rpm, ``None`` if the agent does not know it.
+    samples : ndarray of float64, shape (samples_per_rev,)
+        The revolution, read-only (detectors must not modify their input).
+    """
+
+    asset: str
+    sequence: int
+    timestamp: float
+    speed_rpm: float | None
+    samples: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """A frame that was not applied, with the reason and a message for the agent's log."""
+
+    asset: str
+    sequence: int
+    reason: RejectReason
+    message: str
+
+    def to_proto(self) -> ingest_pb2.Rejection:
+        """The rejection as it travels in an ``Ack``."""
+        return ingest_pb2.Rejection(
+            asset=self.asset,
+            sequence=self.sequence,
+            reason=self.reason.name,
+            message=self.message,
+        )
+
+
+class ProtocolError(ValueError):
+    """The exchange itself is malformed (not one frame): the stream ends INVALID_ARGUMENT."""
+
+
+@dataclass(frozen=True)
+class HelloInfo:
+    """A validated ``Hello``: the stream's assets (first one routes), agent id and version."""
+
+    assets: tuple[str, ...]
+    agent_id: str
+    protocol_version: int
+
+
+class FrameSink(Protocol):
+    """What the ingest servicer hands frames to (implemented by ``gearwatch.server.ingest``).
+
+    The servicer calls it from one thread per stream, so implementations must
+    be safe for concurrent calls on different assets; two streams for the same
+    asset may also overlap (an agent reconnecting before the old stream died).
+    """
+
+    def open_assets(self, assets: Sequence[str]) -> dict[str, int | None]:
+        """Prepare ``assets`` for a new stream; return the last committed sequence of each.
+
+        ``None`` means nothing is committed yet. Assets the server refuses are
+        absent from the result; their frames are rejected ``UNKNOWN_ASSET``.
+        """
+        ...
+
+    def samples_per_rev(self, asset: str) -> int | None:
+        """The revolution length established for ``asset``, ``None`` if not known yet.
+
+        Once `apply` has returned for an asset this must return the length applied.
+        """
+        ...
+
+    def apply(self, asset: str, frames: Sequence[ValidFrame]) -> int:
+        """Run the detectors on ``frames`` and commit state and last sequence in one transaction.
+
+        Called only with valid frames of one asset, in strictly increasing
+        sequence order, all of the established length. Returns the highest
+        committed sequence of the asset; the servicer acks it only after this
+        returns, so an exception here means nothing was acknowledged.
+        """
+        ...
+
+    def reject(self, rejection: Rejection) -> None:
+        """Count ``rejection`` (``gearwatch_frames_rejected_total{asset,reason}``)."""
+        ...
+
+    def agent_connected(self, delta: int) -> None:
+        """Add ``delta`` (+1 on stream open, -1 on close) to the connected-agents gauge."""
+        ...
+
+
+def check_asset_id(asset: str) -> str:
+    """Return ``asset`` if it is a valid asset id, else raise `ValueError`.
+
+    Asset ids become Prometheus label values and log fields, so they are
+    bounded: 1 to 128 letters, digits and ``._:-``, starting alphanumeric.
+    """
+    if not _ASSET_ID.match(asset):
+        raise ValueError(
+            f"asset id {asset!r} must be 1 to 128 letters, digits and '._:-', "
+            "starting with a letter or digit"
+        )
+    return asset
+
+
+def parse_hello(message: ingest_pb2.AgentMessage, metadata_asset: str | None) -> HelloInfo:
+    """Validate the first message of a stream; raise `ProtocolError` if it is no good Hello.
+
+    ``metadata_asset`` is the ``gearwatch-asset`` call metadata (``None`` if the
+    client sent none): when present it must name the Hello's first asset, or a
+    proxy routing on it would send the stream where its frames do not belong.
+    """
+    if message.WhichOneof("kind") != "hello":
+        raise ProtocolError("the first message of a stream must be a Hello")
+    hello = message.hello
+    if hello.protocol_version != PROTOCOL_VERSION:
+        raise ProtocolError(
+            f"protocol version {hello.protocol_version} is not supported "
+            f"(this server speaks {PROTOCOL_VERSION})"
+        )
+    assets = tuple(hello.assets)
+    if not assets:
+        raise ProtocolError("the Hello names no asset")
+    if len(set(assets)) != len(assets):
+        raise ProtocolError("the Hello names an asset twice")
+    for asset in assets:
+        try:
+            check_asset_id(asset)
+        except ValueError as exc:
+            raise ProtocolError(str(exc)) from None
+    if metadata_asset is not None and metadata_asset != assets[0]:
+        raise ProtocolError(
+            f"call metadata {ASSET_METADATA_KEY}={metadata_asset!r} is not the Hello's "
+            f"first asset {assets[0]!r}"
+        )
+    return HelloInfo(assets, hello.agent_id[:128], hello.protocol_version)
+
+
+def decode_frame(
+    frame: ingest_pb2.Frame, *, expected_samples_per_rev: int | None, last_sequence: int | None
+) -> ValidFrame | Rejection:
+    """Decode one frame, or say why it cannot be applied.
+
+    Parameters
+    ----------
+    frame : gearwatch.v1.Frame
+        The frame as received.
+    expected_samples_per_rev : int or None
+        The asset's established revolution length; ``None`` accepts any length
+        (the first frame of a new asset establishes it).
+    last_sequence : int or None
+        The highest sequence seen or committed for the asset; the frame must be
+        above it. ``None`` if there is none.
+
+    Returns
+    -------
+    ValidFrame or Rejection
+        Checks run from the cheapest to the dearest, and the first failure wins.
+    """
+
+    def reject(reason: RejectReason, message: str) -> Rejection:
+        return Rejection(frame.asset, frame.sequence, reason, message)
+
+    spr = frame.samples_per_rev
+    if last_sequence is not None and frame.sequence <= last_sequence:
+        return reject(
+            RejectReason.SEQUENCE_BACKWARDS,
+            f"sequence {frame.sequence} is not above {last_sequence}",
+        )
+    if not 0 < spr <= MAX_SAMPLES_PER_REV:
+        return reject(
+            RejectReason.WRONG_LENGTH,
+            f"samples_per_rev {spr} is not in 1..{MAX_SAMPLES_PER_REV}",
+        )
+    data = frame.samples
+    nbytes = len(data)
+    if nbytes % 4 or nbytes != 4 * spr:
+        return reject(
+            RejectReason.BAD_BYTE_COUNT,
+            f"samples holds {nbytes} bytes, expected 4 * samples_per_rev = {4 * spr}",
+        )
+    if expected_samples_per_rev is not None and spr != expected_samples_per_rev:
+        return reject(
+            RejectReason.WRONG_LENGTH,
+            f"samples_per_rev {spr} differs from the asset's {expected_samples_per_rev}",
+        )
+    raw = np.frombuffer(data, dtype="<f4")
+    finite = np.isfinite(raw)
+    if not finite.all():
+        return reject(
+            RejectReason.NON_FINITE,
+            f"{int(finite.size - np.count_nonzero(finite))} of {spr} samples are NaN or infinite",
+        )
+    speed: float | None = None
+    if frame.HasField("speed_rpm"):
+        speed = frame.speed_rpm
+        if not math.isfinite(speed):
+            return reject(RejectReason.NON_FINITE, f"speed_rpm is {speed}")
+    samples = raw.astype(np.float64)
+    samples.flags.writeable = False
+    return ValidFrame(
+        asset=frame.asset,
+        sequence=frame.sequence,
+        timestamp=frame.timestamp_unix_nano / 1e9,
+        speed_rpm=speed,
+        samples=samples,
+    )
+
+
+class StreamValidator:
+    """Validates the frames of one stream against its Hello and each asset's position.
+
+    Parameters
+    ----------
+    hello_assets : sequence of str
+        The assets the Hello named; frames for others are ``ASSET_NOT_IN_HELLO``.
+    opened : mapping of str to int or None
+        `FrameSink.open_assets` for those assets: the accepted ones with their
+        last committed sequence; the others are ``UNKNOWN_ASSET``.
+    samples_per_rev : callable
+        `FrameSink.samples_per_rev`, asked once per asset and batch: the sink
+        stays the authority on an asset's length (a re-learn may change it).
+    """
+
+    def __init__(
+        self,
+        hello_assets: Sequence[str],
+        opened: Mapping[str, int | None],
+        samples_per_rev: Callable[[str], int | None],
+    ) -> None:
+        self._hello = frozenset(hello_assets)
+        self._last: dict[str, int | None] = dict(opened)
+        self._samples_per_rev = samples_per_rev
+        self._lengths: dict[str, int | None] = {}
+
+    def advance(self, asset: str, committed: int) -> None:
+        """Raise the asset's last sequence to ``committed`` (what `FrameSink.apply` returned)."""
+        last = self._last.get(asset)
+        if asset in self._last and (last is None or committed > last):
+            self._last[asset] = committed
+
+    def begin_batch(self) -> None:
+        """Forget cached lengths, so each batch asks the sink afresh."""
+        self._lengths.clear()
+
+    def check(self, frame: ingest_pb2.Frame) -> ValidFrame | Rejection:
+        """Validate ``frame``; a valid one advances its asset's last sequence."""
+        asset = frame.asset
+        if asset not in self._hello:
+            return Rejection(
+                asset,
+                frame.sequence,
+                RejectReason.ASSET_NOT_IN_HELLO,
+                f"asset {asset!r} is not one of this stream's Hello assets",
+            )
+        if asset not in self._last:
+            return Rejection(
+                asset,
+                frame.sequence,
+                RejectReason.UNKNOWN_ASSET,
+                f"the server refuses asset {asset!r}",
+            )
+        if asset not in self._lengths:
+            self._lengths[asset] = self._samples_per_rev(asset)
+        result = decode_frame(
+            frame,
+            expected_samples_per_rev=self._lengths[asset],
+            last_sequence=self._last[asset],
+        )
+        if isinstance(result, ValidFrame):
+            self._last[asset] = result.sequence
+            self._lengths[asset] = result.samples.shape[0]
+        return result

@@ -1,0 +1,480 @@
+"""The gRPC face of the server: the Ingest stream, the Admin service, health and shutdown.
+
+The servicers decode nothing themselves and keep no detector state: frames go
+through `gearwatch.server.frames` to a `FrameSink`, operator calls to an
+`AdminHandler`. Each stream runs in its own thread of the server's pool, so one
+asset's detector work never stalls another asset's stream; a stream holds its
+thread for its whole life, which is why the pool keeps a few threads back from
+the stream limit for health checks and admin calls.
+
+Exceptions become status codes in one place, `status_for`: the client sees a
+code and a short message, never a traceback (that goes to the server log).
+
+Examples
+--------
+>>> server, health, port = build_grpc_server(sink, admin, "127.0.0.1:0")  # doctest: +SKIP
+>>> server.start()  # doctest: +SKIP
+>>> shutdown(server, health, grace=5.0)  # on SIGTERM  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import uuid
+import weakref
+from collections.abc import Iterable, Iterator, Sequence
+from concurrent import futures
+from dataclasses import dataclass
+from typing import Any, NoReturn, Protocol
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_health.v1.health import HealthServicer
+
+from gearwatch.server.frames import (
+    ASSET_METADATA_KEY,
+    PROTOCOL_VERSION,
+    FrameSink,
+    ProtocolError,
+    Rejection,
+    StreamValidator,
+    ValidFrame,
+    check_asset_id,
+    parse_hello,
+)
+from gearwatch.v1 import ingest_pb2
+
+__all__ = [
+    "DEFAULT_MAX_MESSAGE_BYTES",
+    "KEEPALIVE_OPTIONS",
+    "UNARY_RESERVE",
+    "AdminHandler",
+    "AdminServicer",
+    "AssetNotFoundError",
+    "AssetStatusData",
+    "DetectorStatusData",
+    "IngestServicer",
+    "ShuttingDownError",
+    "TooManyStreamsError",
+    "build_grpc_server",
+    "server_options",
+    "shutdown",
+    "status_for",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+"""Largest message accepted: 16 MiB holds 16 revolutions of 262,144 samples."""
+
+UNARY_RESERVE = 4
+"""Pool threads kept back from streams so health checks and admin calls still answer."""
+
+KEEPALIVE_OPTIONS: tuple[tuple[str, int], ...] = (
+    # The server pings an idle agent every 60 s and drops it after 20 s of silence.
+    ("grpc.keepalive_time_ms", 60_000),
+    ("grpc.keepalive_timeout_ms", 20_000),
+    # Agents ping every 20 s (gearwatch.agent.transport.KEEPALIVE_OPTIONS) even when
+    # no data flows; accepting pings 10 s apart leaves a factor of two before the
+    # server would answer them with GOAWAY (too_many_pings).
+    ("grpc.http2.min_recv_ping_interval_without_data_ms", 10_000),
+    ("grpc.http2.max_ping_strikes", 2),
+    ("grpc.keepalive_permit_without_calls", 1),
+)
+"""Keepalive settings; they must agree with the agent's (a test checks it)."""
+
+_STREAM_METHOD = ingest_pb2.DESCRIPTOR.services_by_name["Ingest"].methods_by_name["Stream"]
+_ADMIN_SERVICE = ingest_pb2.DESCRIPTOR.services_by_name["Admin"]
+
+
+class ShuttingDownError(Exception):
+    """The server is draining: the agent should reconnect (to this server or another)."""
+
+
+class TooManyStreamsError(Exception):
+    """The server has no thread left for another stream (backpressure)."""
+
+
+class AssetNotFoundError(LookupError):
+    """An admin call names an asset the server does not know."""
+
+
+@dataclass(frozen=True)
+class DetectorStatusData:
+    """One detector of an asset, as `AdminHandler.status` reports it.
+
+    ``threshold`` is NaN while not learned; ``cdd`` is the last revolution's decision.
+    """
+
+    name: str
+    phase: str
+    learning_progress: float
+    threshold: float
+    cdd: int
+
+
+@dataclass(frozen=True)
+class AssetStatusData:
+    """One asset as `AdminHandler.status` reports it (``committed_sequence`` None: nothing yet)."""
+
+    asset: str
+    committed_sequence: int | None
+    revolutions: int
+    detectors: tuple[DetectorStatusData, ...] = ()
+
+
+class AdminHandler(Protocol):
+    """What the Admin service calls (implemented by ``gearwatch.server.ingest``)."""
+
+    def relearn(self, asset: str) -> bool:
+        """Forget ``asset``'s baseline and learn anew; ``False`` if the asset is unknown."""
+        ...
+
+    def status(self) -> list[AssetStatusData]:
+        """Every asset the server holds state for."""
+        ...
+
+
+def status_for(exc: BaseException) -> tuple[grpc.StatusCode, str]:
+    """The status code and client-facing message for an exception raised by a handler.
+
+    The single place that decides what a client sees: malformed input is
+    ``INVALID_ARGUMENT`` with its reason, a draining server ``UNAVAILABLE`` (the
+    agent retries), no room ``RESOURCE_EXHAUSTED`` (retried with backoff), and
+    anything unexpected ``INTERNAL`` with only an id to find the logged traceback.
+    """
+    if isinstance(exc, ProtocolError):
+        return grpc.StatusCode.INVALID_ARGUMENT, str(exc)
+    if isinstance(exc, ShuttingDownError):
+        return grpc.StatusCode.UNAVAILABLE, "server is shutting down"
+    if isinstance(exc, TooManyStreamsError):
+        return grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc)
+    if isinstance(exc, AssetNotFoundError):
+        return grpc.StatusCode.NOT_FOUND, str(exc)
+    return grpc.StatusCode.INTERNAL, "internal server error"
+
+
+def _fail(context: grpc.ServicerContext, exc: Exception, what: str) -> NoReturn:
+    code, message = status_for(exc)
+    if code is grpc.StatusCode.INTERNAL:
+        incident = uuid.uuid4().hex[:12]
+        log.error("%s failed (incident %s)", what, incident, exc_info=exc)
+        message = f"{message} (incident {incident})"
+    else:
+        log.info("%s ended %s: %s", what, code.name, message)
+    context.abort(code, message)
+
+
+def _metadata_asset(context: grpc.ServicerContext) -> str | None:
+    for key, value in context.invocation_metadata():
+        if key == ASSET_METADATA_KEY:
+            return value if isinstance(value, str) else value.decode("utf-8", "replace")
+    return None
+
+
+def _position(asset: str, committed: int | None) -> ingest_pb2.AssetPosition:
+    return ingest_pb2.AssetPosition(
+        asset=asset,
+        has_committed=committed is not None,
+        committed_sequence=committed or 0,
+    )
+
+
+class IngestServicer:
+    """Serves ``gearwatch.v1.Ingest/Stream`` over a `FrameSink`.
+
+    Parameters
+    ----------
+    sink : FrameSink
+        Applies valid frames and counts rejections.
+    max_streams : int
+        Concurrent streams; one more is refused ``RESOURCE_EXHAUSTED`` at once
+        instead of waiting for a pool thread that may never come.
+    max_message_bytes : int
+        The server's message limit, told to agents in the Welcome.
+    """
+
+    def __init__(
+        self,
+        sink: FrameSink,
+        *,
+        max_streams: int,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ) -> None:
+        self._sink = sink
+        self._max_message_bytes = min(max_message_bytes, 2**32 - 1)  # a uint32 on the wire
+        self._slots = threading.BoundedSemaphore(max_streams)
+        self._max_streams = max_streams
+        self._draining = threading.Event()
+
+    def drain(self) -> None:
+        """Refuse new streams and end open ones after their current batch (UNAVAILABLE)."""
+        self._draining.set()
+
+    def stream(
+        self, requests: Iterator[ingest_pb2.AgentMessage], context: grpc.ServicerContext
+    ) -> Iterator[ingest_pb2.ServerMessage]:
+        """The stream handler: Hello, Welcome, then one Ack per FrameBatch."""
+        peer = context.peer()
+        try:
+            if self._draining.is_set():
+                raise ShuttingDownError
+            if not self._slots.acquire(blocking=False):
+                raise TooManyStreamsError(f"server is at its limit of {self._max_streams} streams")
+            try:
+                self._sink.agent_connected(1)
+                try:
+                    yield from self._exchange(requests, context)
+                finally:
+                    self._sink.agent_connected(-1)
+            finally:
+                self._slots.release()
+        except grpc.RpcError:
+            log.info("stream from %s: client went away", peer)
+        except Exception as exc:
+            _fail(context, exc, f"stream from {peer}")
+
+    def _exchange(
+        self, requests: Iterator[ingest_pb2.AgentMessage], context: grpc.ServicerContext
+    ) -> Iterator[ingest_pb2.ServerMessage]:
+        first = next(requests, None)
+        if first is None:
+            return
+        hello = parse_hello(first, _metadata_asset(context))
+        opened = self._sink.open_assets(hello.assets)
+        committed = {asset: opened[asset] for asset in hello.assets if asset in opened}
+        log.info(
+            "agent %r (%s) streams %s; refused %s",
+            hello.agent_id,
+            context.peer(),
+            sorted(committed),
+            sorted(set(hello.assets) - set(committed)),
+        )
+        yield ingest_pb2.ServerMessage(
+            welcome=ingest_pb2.Welcome(
+                positions=[_position(a, c) for a, c in committed.items()],
+                refused_assets=[a for a in hello.assets if a not in committed],
+                protocol_version=PROTOCOL_VERSION,
+                max_message_bytes=self._max_message_bytes,
+            )
+        )
+        validator = StreamValidator(hello.assets, committed, self._sink.samples_per_rev)
+        for message in requests:
+            if message.WhichOneof("kind") != "batch":
+                raise ProtocolError("after the Hello, a stream carries only FrameBatch messages")
+            yield self._batch(message.batch, validator, committed)
+            if self._draining.is_set():
+                raise ShuttingDownError
+
+    def _batch(
+        self,
+        batch: ingest_pb2.FrameBatch,
+        validator: StreamValidator,
+        committed: dict[str, int | None],
+    ) -> ingest_pb2.ServerMessage:
+        """Validate, apply per asset, and answer; the Ack leaves only after every apply."""
+        validator.begin_batch()
+        groups: dict[str, list[ValidFrame]] = {}
+        rejections: list[Rejection] = []
+        touched: dict[str, None] = {}
+        for frame in batch.frames:
+            result = validator.check(frame)
+            if isinstance(result, Rejection):
+                rejections.append(result)
+                self._sink.reject(result)
+            else:
+                groups.setdefault(result.asset, []).append(result)
+            if frame.asset in committed:
+                touched[frame.asset] = None
+        for asset, frames in groups.items():
+            position = self._sink.apply(asset, frames)
+            if position >= 0:  # a sink that committed nothing may answer -1
+                committed[asset] = position
+                validator.advance(asset, position)
+        return ingest_pb2.ServerMessage(
+            ack=ingest_pb2.Ack(
+                committed=[_position(a, committed[a]) for a in touched],
+                rejections=[r.to_proto() for r in rejections],
+            )
+        )
+
+
+class AdminServicer:
+    """Serves ``gearwatch.v1.Admin`` over an `AdminHandler`."""
+
+    def __init__(self, handler: AdminHandler) -> None:
+        self._handler = handler
+
+    def relearn(
+        self, request: ingest_pb2.RelearnRequest, context: grpc.ServicerContext
+    ) -> ingest_pb2.RelearnResponse:
+        """Re-learn one asset; NOT_FOUND if unknown, INVALID_ARGUMENT if malformed."""
+        try:
+            try:
+                asset = check_asset_id(request.asset)
+            except ValueError as exc:
+                raise ProtocolError(str(exc)) from None
+            if not self._handler.relearn(asset):
+                raise AssetNotFoundError(f"no asset {asset!r} on this server")
+            log.warning("asset %s: re-learn requested by %s", asset, context.peer())
+            return ingest_pb2.RelearnResponse()
+        except Exception as exc:
+            _fail(context, exc, "Admin.Relearn")
+
+    def status(
+        self, request: ingest_pb2.StatusRequest, context: grpc.ServicerContext
+    ) -> ingest_pb2.StatusResponse:
+        """Every asset's position, revolutions and detector phases, sorted by asset id."""
+        try:
+            rows = sorted(self._handler.status(), key=lambda row: row.asset)
+            return ingest_pb2.StatusResponse(assets=[_asset_status(row) for row in rows])
+        except Exception as exc:
+            _fail(context, exc, "Admin.Status")
+
+
+def _asset_status(row: AssetStatusData) -> ingest_pb2.AssetStatus:
+    return ingest_pb2.AssetStatus(
+        asset=row.asset,
+        has_committed=row.committed_sequence is not None,
+        committed_sequence=row.committed_sequence or 0,
+        revolutions=row.revolutions,
+        detectors=[
+            ingest_pb2.DetectorStatus(
+                name=d.name,
+                phase=d.phase,
+                learning_progress=d.learning_progress,
+                threshold=d.threshold,
+                cdd=d.cdd,
+            )
+            for d in row.detectors
+        ],
+    )
+
+
+def _handlers(
+    ingest: IngestServicer, admin: AdminServicer
+) -> list[grpc.GenericRpcHandler[Any, Any]]:
+    """Method handlers named from the proto descriptor, typed (the generated module is not)."""
+    stream = grpc.stream_stream_rpc_method_handler(
+        ingest.stream,
+        request_deserializer=ingest_pb2.AgentMessage.FromString,
+        response_serializer=ingest_pb2.ServerMessage.SerializeToString,
+    )
+    relearn = grpc.unary_unary_rpc_method_handler(
+        admin.relearn,
+        request_deserializer=ingest_pb2.RelearnRequest.FromString,
+        response_serializer=ingest_pb2.RelearnResponse.SerializeToString,
+    )
+    status = grpc.unary_unary_rpc_method_handler(
+        admin.status,
+        request_deserializer=ingest_pb2.StatusRequest.FromString,
+        response_serializer=ingest_pb2.StatusResponse.SerializeToString,
+    )
+    return [
+        grpc.method_handlers_generic_handler(
+            _STREAM_METHOD.containing_service.full_name, {_STREAM_METHOD.name: stream}
+        ),
+        grpc.method_handlers_generic_handler(
+            _ADMIN_SERVICE.full_name, {"Relearn": relearn, "Status": status}
+        ),
+    ]
+
+
+def server_options(max_message_bytes: int) -> list[tuple[str, int]]:
+    """Channel arguments of the server: message size limits and `KEEPALIVE_OPTIONS`."""
+    return [
+        ("grpc.max_receive_message_length", max_message_bytes),
+        ("grpc.max_send_message_length", max_message_bytes),
+        # gRPC shares ports by default (SO_REUSEPORT): a second server on the same
+        # address would silently take half the agents. Fail to bind instead.
+        ("grpc.so_reuseport", 0),
+        *KEEPALIVE_OPTIONS,
+    ]
+
+
+_INGEST: weakref.WeakKeyDictionary[grpc.Server, IngestServicer] = weakref.WeakKeyDictionary()
+
+_SERVICES: Sequence[str] = ("", "gearwatch.v1.Ingest", "gearwatch.v1.Admin")
+
+
+def build_grpc_server(
+    sink: FrameSink,
+    admin: AdminHandler,
+    listen: str,
+    *,
+    max_workers: int = 64,
+    max_streams: int | None = None,
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    extra_handlers: Iterable[grpc.GenericRpcHandler[Any, Any]] = (),
+) -> tuple[grpc.Server, HealthServicer, int]:
+    """Build the gRPC server with Ingest, Admin and health, bound to ``listen`` but not started.
+
+    Parameters
+    ----------
+    sink : FrameSink
+        Where the Ingest stream's frames go.
+    admin : AdminHandler
+        What the Admin service calls.
+    listen : str
+        ``HOST:PORT``; port 0 picks a free port (returned).
+    max_workers : int
+        Threads in the pool; each open stream holds one.
+    max_streams : int or None
+        Concurrent streams; default ``max_workers - UNARY_RESERVE``.
+    max_message_bytes : int
+        Largest message in either direction.
+    extra_handlers : iterable of grpc.GenericRpcHandler
+        More services on the same port (reflection, a future auth service).
+
+    Returns
+    -------
+    server : grpc.Server
+        Call ``server.start()``; stop it with `shutdown`.
+    health : grpc_health.v1.health.HealthServicer
+        Reports SERVING for ``""``, ``gearwatch.v1.Ingest`` and ``gearwatch.v1.Admin``.
+    port : int
+        The bound port.
+    """
+    if max_workers <= UNARY_RESERVE:
+        raise ValueError(f"max_workers must be above {UNARY_RESERVE}, got {max_workers}")
+    streams = max_workers - UNARY_RESERVE if max_streams is None else max_streams
+    if not 0 < streams <= max_workers - UNARY_RESERVE:
+        raise ValueError(
+            f"max_streams must be in 1..{max_workers - UNARY_RESERVE} "
+            f"(max_workers - {UNARY_RESERVE}), got {streams}"
+        )
+    ingest = IngestServicer(sink, max_streams=streams, max_message_bytes=max_message_bytes)
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="gearwatch-grpc"),
+        handlers=[*_handlers(ingest, AdminServicer(admin)), *extra_handlers],
+        options=server_options(max_message_bytes),
+    )
+    checker = HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(checker, server)
+    for service in _SERVICES:
+        checker.set(service, health_pb2.HealthCheckResponse.SERVING)
+    try:
+        port = server.add_insecure_port(listen)
+    except RuntimeError as exc:
+        raise OSError(f"cannot listen on {listen}: {exc}") from None
+    if port == 0:
+        raise OSError(f"cannot listen on {listen}")
+    _INGEST[server] = ingest
+    return server, checker, port
+
+
+def shutdown(server: grpc.Server, health: HealthServicer, grace: float) -> None:
+    """Stop gracefully: NOT_SERVING, then finish open batches, then stop after ``grace`` seconds.
+
+    Health turns NOT_SERVING first so load balancers stop sending agents here.
+    Open streams end UNAVAILABLE after the batch they are applying (so the
+    agent reconnects and resends only what was not committed); a stream still
+    open after ``grace`` is cancelled, which the agent also sees as UNAVAILABLE.
+    Returns once the server has stopped.
+    """
+    health.enter_graceful_shutdown()
+    ingest = _INGEST.get(server)
+    if ingest is not None:
+        ingest.drain()
+    server.stop(grace).wait()

@@ -1,0 +1,297 @@
+"""Ingest: valid frames of an asset → its pipeline → one commit → metrics.
+
+This is the server's side of the stream (the `FrameSink` the gRPC servicer
+calls) and its admin actions. Each asset has its own lock, so streams of
+different assets run their detectors in parallel threads and never wait on
+each other; two streams of the same asset are serialised.
+
+A block is committed (pipeline state and highest sequence number in one
+transaction) before `apply` returns, and the servicer acknowledges only after
+that. If the commit fails, the asset's pipeline is reloaded from the last
+committed state, so memory never runs ahead of the disk: the agent resends
+and the revolutions are applied once.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gearwatch.server.config import ServerConfig
+from gearwatch.server.frames import Rejection, ValidFrame
+from gearwatch.server.grpc_service import AssetStatusData, DetectorStatusData
+from gearwatch.server.metrics import ServerMetrics
+from gearwatch.server.pipeline import AssetPipeline, Scored
+from gearwatch.server.plugin_host import PluginHost
+from gearwatch.server.store import AssetRecord, StateStore
+
+__all__ = ["Ingest"]
+
+log = logging.getLogger(__name__)
+
+_SPR_KEY = "samples_per_rev"
+_LATEST_KEY = "latest"
+
+
+@dataclass
+class _Asset:
+    """One served asset: its pipeline, position and lock."""
+
+    name: str
+    pipeline: AssetPipeline
+    last_sequence: int | None
+    samples_per_rev: int | None
+    last_timestamp: float | None
+    lock: threading.Lock
+    latest: dict[str, dict[str, float | None]] = field(default_factory=dict)
+    """Each detector's last cdd, score, threshold and residual variance (stored too)."""
+
+
+class Ingest:
+    """The per-asset pipelines of a server, their persistence and their metrics.
+
+    Parameters
+    ----------
+    config : ServerConfig
+        Which assets are served, with which pipeline.
+    store : StateStore
+        Where each asset's state and last sequence number are committed.
+    metrics : ServerMetrics
+        The exposition the results go to.
+    host : PluginHost
+        Builds the detectors.
+    """
+
+    def __init__(
+        self, config: ServerConfig, store: StateStore, metrics: ServerMetrics, host: PluginHost
+    ) -> None:
+        self._config = config
+        self._store = store
+        self._metrics = metrics
+        self._host = host
+        self._assets: dict[str, _Asset] = {}
+        self._registry_lock = threading.Lock()
+        for asset in sorted(set(config.assets) | set(store.assets())):
+            if config.pipeline_for(asset) is not None:
+                self._asset(asset)
+
+    # -- loading -------------------------------------------------------------------
+
+    def _asset(self, name: str) -> _Asset | None:
+        """The served asset ``name``, loading it from the store on first use."""
+        with self._registry_lock:
+            asset = self._assets.get(name)
+            if asset is not None:
+                return asset
+            pipeline_config = self._config.pipeline_for(name)
+            if pipeline_config is None:
+                return None
+            asset = self._load(name, self._store.load(name))
+            self._assets[name] = asset
+        self._metrics.board.ensure_asset(
+            name,
+            [s.name for s in asset.pipeline.slots],
+            revolutions=asset.pipeline.revolutions,
+            last_timestamp=asset.last_timestamp,
+        )
+        self._metrics.board.restore(name, asset.latest, asset.pipeline.slots)
+        return asset
+
+    def _load(self, name: str, record: AssetRecord | None) -> _Asset:
+        pipeline_config = self._config.pipeline_for(name)
+        assert pipeline_config is not None
+        pipeline = AssetPipeline(name, pipeline_config, self._host)
+        spr = None
+        last_timestamp = None
+        latest: dict[str, dict[str, float | None]] = {}
+        if record is not None:
+            pipeline.revolutions = record.revolutions
+            if record.pipeline_state is not None:
+                pipeline.restore_state(record.pipeline_state)
+                spr = record.pipeline_state.get(_SPR_KEY)
+                last_timestamp = record.pipeline_state.get("last_timestamp")
+                latest = dict(record.pipeline_state.get(_LATEST_KEY) or {})
+                log.info(
+                    "asset %s: restored (%s, %d revolutions)",
+                    name,
+                    pipeline.phase.value,
+                    pipeline.revolutions,
+                )
+        return _Asset(
+            name=name,
+            pipeline=pipeline,
+            last_sequence=None if record is None else record.last_sequence,
+            samples_per_rev=None if spr is None else int(spr),
+            last_timestamp=None if last_timestamp is None else float(last_timestamp),
+            lock=threading.Lock(),
+            latest=latest,
+        )
+
+    # -- FrameSink ---------------------------------------------------------------------
+
+    def open_assets(self, assets: Sequence[str]) -> dict[str, int | None]:
+        """Last committed sequence per served asset; refused assets are left out."""
+        positions: dict[str, int | None] = {}
+        for name in assets:
+            asset = self._asset(name)
+            if asset is None:
+                log.warning("asset %s refused: not configured and unknown assets are refused", name)
+                continue
+            with asset.lock:
+                positions[name] = asset.last_sequence
+        return positions
+
+    def samples_per_rev(self, asset: str) -> int | None:
+        """The revolution length the asset's detectors were started on, if known."""
+        served = self._assets.get(asset)
+        return None if served is None else served.samples_per_rev
+
+    def apply(self, asset: str, frames: Sequence[ValidFrame]) -> int:
+        """Run the frames through the asset's pipeline, commit, record metrics.
+
+        Frames whose sequence number is already committed are skipped (a
+        resend after a lost ack), so each revolution changes state once.
+        """
+        served = self._asset(asset)
+        if served is None:
+            raise KeyError(f"asset {asset!r} is not served")
+        started = time.monotonic()
+        with served.lock:
+            fresh = [
+                f
+                for f in frames
+                if served.last_sequence is None or f.sequence > served.last_sequence
+            ]
+            if not fresh:
+                return served.last_sequence if served.last_sequence is not None else -1
+            block = np.stack([f.samples for f in fresh])
+            scored = served.pipeline.process(block)
+            last = fresh[-1]
+            latest = _latest_values(served.latest, scored)
+            state = served.pipeline.save_state()
+            state[_SPR_KEY] = int(block.shape[1])
+            state["last_timestamp"] = last.timestamp
+            state[_LATEST_KEY] = latest
+            try:
+                self._store.commit(asset, last.sequence, state, served.pipeline.revolutions)
+            except Exception:
+                log.exception("asset %s: commit failed; reloading the last committed state", asset)
+                self._reload(served)
+                raise
+            served.last_sequence = last.sequence
+            served.samples_per_rev = int(block.shape[1])
+            served.last_timestamp = last.timestamp
+            served.latest = latest
+            self._metrics.board.record(
+                asset, scored, served.pipeline.slots, served.pipeline.revolutions, last.timestamp
+            )
+        self._metrics.observe_latency(time.monotonic() - started)
+        return last.sequence
+
+    def _reload(self, served: _Asset) -> None:
+        fresh = self._load(served.name, self._store.load(served.name))
+        served.pipeline = fresh.pipeline
+        served.last_sequence = fresh.last_sequence
+        served.samples_per_rev = fresh.samples_per_rev
+
+    def reject(self, rejection: Rejection) -> None:
+        """Count a rejected frame (under its asset if served, else ``_unknown``)."""
+        asset = rejection.asset if rejection.asset in self._assets else "_unknown"
+        self._metrics.board.reject(asset, rejection.reason.value)
+        log.info(
+            "rejected frame %s/%d: %s (%s)",
+            rejection.asset,
+            rejection.sequence,
+            rejection.reason.value,
+            rejection.message,
+        )
+
+    def agent_connected(self, delta: int) -> None:
+        """Track connected agents for the ``gearwatch_connected_agents`` gauge."""
+        self._metrics.board.agents(delta)
+
+    # -- admin ---------------------------------------------------------------------------
+
+    def relearn(self, asset: str) -> bool:
+        """Start the asset's detectors learning anew (after a repair); keep its sequence.
+
+        False if the server has never seen ``asset`` (a typo must not create one).
+        """
+        if asset not in self._assets and self._store.load(asset) is None:
+            return False
+        served = self._asset(asset)
+        if served is None:
+            return False
+        with served.lock:
+            self._store.forget_state(asset)
+            revolutions = served.pipeline.revolutions
+            pipeline_config = self._config.pipeline_for(asset)
+            assert pipeline_config is not None
+            served.pipeline = AssetPipeline(asset, pipeline_config, self._host)
+            served.pipeline.revolutions = revolutions
+            served.samples_per_rev = None
+        self._metrics.board.remove_asset(asset)
+        self._metrics.board.ensure_asset(
+            asset,
+            [s.name for s in served.pipeline.slots],
+            revolutions=revolutions,
+            last_timestamp=served.last_timestamp,
+        )
+        log.warning("asset %s: re-learning on operator request", asset)
+        return True
+
+    def status(self) -> list[AssetStatusData]:
+        """A snapshot of every served asset, sorted by id."""
+        with self._registry_lock:
+            assets = sorted(self._assets.values(), key=lambda a: a.name)
+        rows = []
+        for a in assets:
+            with a.lock:
+                detectors = tuple(
+                    DetectorStatusData(
+                        name=s.name,
+                        phase=s.detector.phase.value,
+                        learning_progress=s.learning_progress,
+                        threshold=_or_nan(a.latest.get(s.name, {}).get("threshold")),
+                        cdd=int(a.latest.get(s.name, {}).get("cdd") or 0),
+                    )
+                    for s in a.pipeline.slots
+                )
+                rows.append(
+                    AssetStatusData(a.name, a.last_sequence, a.pipeline.revolutions, detectors)
+                )
+        return rows
+
+
+def _latest_values(
+    previous: dict[str, dict[str, float | None]], scored: Sequence[Scored]
+) -> dict[str, dict[str, float | None]]:
+    """Each detector's last row after this block (unchanged detectors keep theirs)."""
+    latest = dict(previous)
+    for s in scored:
+        results = s.results
+        if not len(results):
+            continue
+        residual = results.extras.get("residual_variance")
+        latest[s.detector] = {
+            "cdd": int(results.cdd[-1]),
+            "score": _finite(results.score[-1]),
+            "threshold": _finite(results.threshold),
+            "residual_variance": None if residual is None else _finite(residual[-1]),
+        }
+    return latest
+
+
+def _finite(value: float) -> float | None:
+    """A float for strict JSON: NaN and Inf become None."""
+    value = float(value)
+    return value if np.isfinite(value) else None
+
+
+def _or_nan(value: float | None) -> float:
+    return float("nan") if value is None else float(value)

@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# The test command: sets up what the tests need, then lint, types, wire
+# contract drift, and the test suite. Safe to run on a fresh machine.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+log() { printf '\n== %s\n' "$*"; }
+
+log "install gearwatch with its development extras"
+python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
+
+# Real Prometheus, Alertmanager and promtool for the rule and integration tests.
+if ! command -v promtool >/dev/null || ! command -v prometheus-alertmanager >/dev/null; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    log "install Debian's prometheus and prometheus-alertmanager"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+      prometheus prometheus-alertmanager >/dev/null
+  else
+    echo "promtool/prometheus-alertmanager missing and not root: their tests will skip" >&2
+  fi
+fi
+
+log "ruff"
+ruff check .
+ruff format --check .
+
+log "mypy (strict)"
+bash tests/typecheck.sh
+
+log "wire contract: generated code matches proto/"
+bash proto/generate.sh --check
+
+log "pytest"
+python -m pytest "$@"

@@ -1,0 +1,181 @@
+"""Agent processes → real gRPC → server → SQLite → /metrics, as a user runs them.
+
+The must-show of the agent ↔ server issue: a faulty and a healthy simulated
+gearbox replayed by agents as two assets; C_dd = 1 only for the faulty one;
+the revolution counter equals what was sent; a server restart between the
+learning period and the fault restores the baseline instead of re-learning.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import urllib.request
+from pathlib import Path
+
+import pytest
+from prometheus_client import CollectorRegistry
+from prometheus_client.parser import text_string_to_metric_families
+
+from gearwatch.agent.simulate_cli import write_run
+from gearwatch.agent.simulator import GearboxModel
+from gearwatch.server.app import ServerApp
+from gearwatch.server.config import load_server_config
+from gearwatch.server.plugin_host import PluginHost
+
+pytestmark = pytest.mark.integration
+
+
+def _server(state: Path) -> ServerApp:
+    config = load_server_config(
+        None, {"grpc_listen": "127.0.0.1:0", "metrics_listen": "127.0.0.1:0", "state": state}
+    )
+    return ServerApp(config, registry=CollectorRegistry(), host=PluginHost(autoload=False))
+
+
+def _agent(port: int, asset: str, files: list[Path]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gearwatch.agent.cli",
+            "--server",
+            f"127.0.0.1:{port}",
+            "--asset",
+            asset,
+            "--source",
+            "file",
+            "--samples-per-rev",
+            "1200",
+            "--rate",
+            "max",
+            "--connect-timeout",
+            "20",
+            *map(str, files),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+
+
+def _metrics(app: ServerApp) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+    url = f"http://127.0.0.1:{app.metrics_port}/metrics"
+    with urllib.request.urlopen(url, timeout=5) as response:
+        text = response.read().decode()
+    return {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for family in text_string_to_metric_families(text)
+        for s in family.samples
+    }
+
+
+def _get(
+    metrics: dict[tuple[str, tuple[tuple[str, str], ...]], float], name: str, **labels: str
+) -> float:
+    return metrics[(name, tuple(sorted(labels.items())))]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, list[Path]]:
+    root = tmp_path_factory.mktemp("runs")
+    return {
+        "faulty": write_run(root / "faulty", GearboxModel(), days=12, revolutions=50, seed=0),
+        "healthy": write_run(
+            root / "healthy", GearboxModel(spall_onset_day=None), days=12, revolutions=50, seed=2
+        ),
+    }
+
+
+def test_faulty_and_healthy_assets_over_real_sockets(
+    tmp_path: Path, runs: dict[str, list[Path]]
+) -> None:
+    with _server(tmp_path / "state.sqlite") as app:
+        for asset, files in (
+            ("gearbox-faulty", runs["faulty"]),
+            ("gearbox-healthy", runs["healthy"]),
+        ):
+            done = _agent(app.grpc_port, asset, files)
+            assert done.returncode == 0, done.stderr
+        m = _metrics(app)
+    of = {"detector": "optimal_filter"}
+    assert _get(m, "gearwatch_cdd", asset="gearbox-faulty", **of) == 1.0
+    assert _get(m, "gearwatch_cdd", asset="gearbox-healthy", **of) == 0.0
+    assert _get(m, "gearwatch_revolutions_flagged_total", asset="gearbox-healthy", **of) == 0
+    assert _get(m, "gearwatch_revolutions_flagged_total", asset="gearbox-faulty", **of) >= 300
+    for asset in ("gearbox-faulty", "gearbox-healthy"):
+        assert _get(m, "gearwatch_revolutions_total", asset=asset) == 600
+        assert _get(m, "gearwatch_learning_progress_ratio", asset=asset, **of) == 1.0
+        assert _get(m, "gearwatch_threshold", asset=asset, **of) > 0
+
+
+def test_restart_between_learning_and_fault_keeps_the_baseline(
+    tmp_path: Path, runs: dict[str, list[Path]]
+) -> None:
+    state = tmp_path / "state.sqlite"
+    files = runs["faulty"]
+    with _server(state) as app:
+        assert _agent(app.grpc_port, "gb", files[:3]).returncode == 0  # days 1-3: learn, monitor
+        before = _metrics(app)
+    threshold = _get(before, "gearwatch_threshold", asset="gb", detector="optimal_filter")
+    with _server(state) as app:
+        restored = _metrics(app)
+        # the baseline is back before any new frame arrives: no re-learning
+        assert (
+            _get(restored, "gearwatch_threshold", asset="gb", detector="optimal_filter")
+            == threshold
+        )
+        assert (
+            _get(
+                restored, "gearwatch_learning_progress_ratio", asset="gb", detector="optimal_filter"
+            )
+            == 1.0
+        )
+        assert _get(restored, "gearwatch_revolutions_total", asset="gb") == 150
+        done = _agent(app.grpc_port, "gb", files[3:])  # days 4-12, the spall from day 6
+        assert done.returncode == 0, done.stderr
+        after = _metrics(app)
+    assert _get(after, "gearwatch_threshold", asset="gb", detector="optimal_filter") == threshold
+    assert _get(after, "gearwatch_cdd", asset="gb", detector="optimal_filter") == 1.0
+    assert _get(after, "gearwatch_revolutions_total", asset="gb") == 600
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "gearwatch.server.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+
+
+def test_status_and_relearn_through_the_admin_service(
+    tmp_path: Path, runs: dict[str, list[Path]]
+) -> None:
+    state = tmp_path / "state.sqlite"
+    with _server(state) as app:
+        assert _agent(app.grpc_port, "gb", runs["healthy"][:2]).returncode == 0
+        server = f"127.0.0.1:{app.grpc_port}"
+        status = _cli("status", "--server", server)
+        assert status.returncode == 0, status.stderr
+        line = next(line for line in status.stdout.splitlines() if line.startswith("gb "))
+        assert line.split()[1:3] == ["99", "100"]  # committed sequence, revolutions
+        assert "optimal_filter S_d=" in line
+        relearn = _cli("relearn", "gb", "--server", server)
+        assert relearn.returncode == 0, relearn.stderr
+        m = _metrics(app)
+        assert (
+            _get(m, "gearwatch_learning_progress_ratio", asset="gb", detector="optimal_filter")
+            == 0.0
+        )
+        assert ("gearwatch_threshold", (("asset", "gb"), ("detector", "optimal_filter"))) not in m
+        assert _get(m, "gearwatch_revolutions_total", asset="gb") == 100  # life count kept
+        unknown = _cli("relearn", "nope", "--server", server)
+        assert unknown.returncode == 1 and "NOT_FOUND" in unknown.stderr
+    offline = _cli("status", "--state", str(state))
+    assert offline.returncode == 0, offline.stderr
+    assert "learns anew" in next(
+        line for line in offline.stdout.splitlines() if line.startswith("gb ")
+    )
