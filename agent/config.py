@@ -27,7 +27,8 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-import yaml
+from gearwatch.agent.yaml_file import ConfigError
+from gearwatch.agent.yaml_file import load_yaml as read_yaml
 
 __all__ = [
     "AgentConfig",
@@ -46,10 +47,6 @@ __all__ = [
 _ASSET_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$")
 _HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[^\s:/\[\]]+):(\d{1,5})$")
 _REQUIRED: Any = object()
-
-
-class ConfigError(ValueError):
-    """A configuration value is wrong; the message names the file, the key and the expectation."""
 
 
 class Options:
@@ -321,23 +318,6 @@ def parse_config(data: Any, origin: str) -> AgentConfig:
         raise opts.error("agent_id", "a string", config.agent_id)
     opts.done()
     return config
-
-
-def read_yaml(path: Path) -> Any:
-    """Parse ``path`` with ``yaml.safe_load``; `ConfigError` names the file and the problem."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not UTF-8 text: {exc}") from None
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise ConfigError(f"{path}: not valid YAML{where}: {problem}") from None
 
 
 def load_config(path: Path | str) -> AgentConfig:

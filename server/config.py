@@ -20,6 +20,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from gearwatch.agent.yaml_file import load_yaml
 from gearwatch.server.frames import check_asset_id
 from gearwatch.server.pipeline_config import (
     DEFAULT_PIPELINE,
@@ -27,7 +28,6 @@ from gearwatch.server.pipeline_config import (
     PipelineConfig,
     parse_pipeline,
 )
-from gearwatch.server.yaml_file import load_yaml
 
 __all__ = [
     "DEFAULT_GRPC_LISTEN",

@@ -181,19 +181,18 @@ def run_demo(
     threads = [threading.Thread(target=stream, args=a, daemon=True) for a in agents]
     for t in threads:
         t.start()
-    deadline = None if duration is None else time.monotonic() + duration
+    deadline = math.inf if duration is None else time.monotonic() + duration
     try:
-        while deadline is None or time.monotonic() < deadline:
-            time.sleep(1.0 if deadline is None else min(1.0, max(deadline - time.monotonic(), 0)))
+        while (left := deadline - time.monotonic()) > 0:
+            time.sleep(min(1.0, left))
             _show(url, out)
     except KeyboardInterrupt:
-        pass
+        _show(url, out)
     finally:
         for client, _ in agents:
             client.abort()
         for t in threads:
             t.join(timeout=5)
-        _show(url, out)
         app.stop(grace=2.0)
     for failure in failures:
         print(f"gearwatch demo: agent failed: {failure}", file=sys.stderr)

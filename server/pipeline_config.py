@@ -19,6 +19,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from gearwatch.agent.yaml_file import ConfigError
 from gearwatch.plugins.registry import check_name
 
 __all__ = [
@@ -29,10 +30,6 @@ __all__ = [
     "PipelineConfig",
     "parse_pipeline",
 ]
-
-
-class ConfigError(ValueError):
-    """A configuration value is wrong; the message names the file, the key and the expectation."""
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from gearwatch.agent.framing import Framing
+from gearwatch.agent.yaml_file import load_yaml
 from gearwatch.server.compare import compare_rows, format_table
 from gearwatch.server.pipeline_config import (
     COMPARE_PIPELINE,
@@ -32,7 +33,6 @@ from gearwatch.server.plugin_host import PluginError, PluginHost
 from gearwatch.server.replay import FileReport, ReplayError, ReplayRow, ReplaySummary, replay
 from gearwatch.server.replay_output import FORMATS, write_rows
 from gearwatch.server.replay_plot import PlotUnavailableError, plot_replay
-from gearwatch.server.yaml_file import load_yaml
 
 __all__ = ["register"]
 

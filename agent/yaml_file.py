@@ -1,4 +1,11 @@
-"""Reading a YAML configuration file safely, with errors that name the file."""
+"""Reading a YAML configuration file safely, and the error every configuration raises.
+
+Agent and server configurations, and replay's pipeline files, all go through
+`load_yaml` (``yaml.safe_load`` only) and raise `ConfigError`, so a user who
+catches one error type catches every configuration problem. It lives on the
+agent side because the server already builds on the agent's modules (replay
+reads recordings with the agent's loaders), never the other way round.
+"""
 
 from __future__ import annotations
 
@@ -7,9 +14,11 @@ from typing import Any
 
 import yaml
 
-from gearwatch.server.pipeline_config import ConfigError
+__all__ = ["ConfigError", "load_yaml"]
 
-__all__ = ["load_yaml"]
+
+class ConfigError(ValueError):
+    """A configuration value is wrong; the message names the file, the key and the expectation."""
 
 
 def load_yaml(path: Path) -> Any:
