@@ -1,0 +1,154 @@
+# Recording and alerting rules for gearwatch.
+#
+# Load by path from prometheus.yml (`rule_files: [gearwatch.rules.yml]`, resolved
+# relative to prometheus.yml). Unit tests: `promtool test rules configs/prometheus/tests/*.yml`.
+# Runbooks: docs/deployment.md, one section per alert (the `runbook` annotation).
+#
+# Severities: `page` wakes someone (only GearToothFault: the optimal_filter detector
+# says a gear is damaged); `warning` is for the working day (the monitoring itself
+# is impaired). The Alertmanager example routes on these two values.
+#
+# Every series keeps the target labels of the scrape (job, instance, site, plant),
+# so alerts name the plant as well as the asset.
+
+groups:
+  # One group: its rules are evaluated in order, so the alerts below always see
+  # the recording rules of the same evaluation, never those of the previous one.
+  - name: gearwatch
+    rules:
+      # Revolutions per second reaching the server, per asset (the shaft speed
+      # in rev/s while the agent keeps up; 0 when the agent is silent).
+      - record: asset:gearwatch_revolutions:rate5m
+        expr: rate(gearwatch_revolutions_total[5m])
+
+      # Fraction of the last 10 minutes' revolutions with C_dd = 1, per asset and
+      # detector. Built on the counters, so no revolution between two scrapes is
+      # missed. NaN when no revolution arrived in the window (0/0): comparisons
+      # with it are false, so a silent asset never looks faulty.
+      - record: asset_detector:gearwatch_revolutions_flagged:ratio_rate10m
+        expr: |
+          rate(gearwatch_revolutions_flagged_total[10m])
+            / ignoring (detector) group_left
+          rate(gearwatch_revolutions_total[10m])
+
+      # Rejected frames per second, per asset and reason.
+      - record: asset_reason:gearwatch_frames_rejected:rate5m
+        expr: rate(gearwatch_frames_rejected_total[5m])
+
+      # A gear fault, debounced three ways so one stray revolution pages nobody:
+      #   1. at least half of the last 10 minutes' revolutions were flagged
+      #      (counters: every revolution counts, not only those a scrape saw;
+      #      a stale gauge from a stopped agent does not count),
+      #   2. the gauge saw a flagged revolution in the last 2 minutes: the fault
+      #      is still there, so a repaired or recovered asset resolves within
+      #      2 minutes instead of when the 10-minute fraction drains. Over a
+      #      window, not the instant value: a faulty gear flags nearly but not
+      #      every revolution, and one healthy-looking revolution sampled by a
+      #      scrape must not restart the `for:` clock,
+      #   3. both held at every evaluation for 5 minutes (`for:`).
+      # A fault appearing abruptly therefore pages after about 10 minutes
+      # (5 for the fraction to pass 0.5, 5 of `for:`).
+      - alert: GearToothFault
+        expr: |
+          asset_detector:gearwatch_revolutions_flagged:ratio_rate10m{detector="optimal_filter"} >= 0.5
+          and
+          max_over_time(gearwatch_cdd{detector="optimal_filter"}[2m]) == 1
+        for: 5m
+        labels:
+          severity: page
+        annotations:
+          summary: "Gear fault on {{ $labels.asset }}{{ with $labels.plant }} ({{ . }}){{ end }}: {{ $labels.detector }} C_dd = 1"
+          description: >-
+            Detector {{ $labels.detector }} on asset {{ $labels.asset }} has flagged
+            {{ $value | humanizePercentage }} of the revolutions of the last 10 minutes.
+            Last revolution: σ_r² = {{ with printf "gearwatch_residual_variance{instance=%q,asset=%q,detector=%q}" $labels.instance $labels.asset $labels.detector | query }}{{ . | first | value | printf "%.4g" }}{{ else }}n/a{{ end }}
+            against S_d = {{ with printf "gearwatch_threshold{instance=%q,asset=%q,detector=%q}" $labels.instance $labels.asset $labels.detector | query }}{{ . | first | value | printf "%.4g" }}{{ else }}n/a{{ end }}.
+          runbook: docs/deployment.md#geartoothfault
+
+      # No revolution from an asset for 5 minutes. THE SILENCE TIME IS THE `5m`
+      # OF THE EXPRESSION, BOTH OF THEM: change them together to suit the
+      # machine (e.g. `30m` for one that stops for short breaks), with the
+      # "5 minutes" of the description and the eval times of
+      # configs/prometheus/tests/agent_silent.yml.
+      # Built on the revolutions counter (which the server persists), not the
+      # last-revolution timestamp, so it also fires for an asset that has sent
+      # nothing since the server (re)started and so has no timestamp. The
+      # `offset` part waits until the asset has been known for that long: a
+      # newly added asset whose agent starts a minute later does not alert.
+      # `for: 1m`: the silence is confirmed over several evaluations, not one.
+      - alert: GearwatchAgentSilent
+        expr: |
+          increase(gearwatch_revolutions_total[5m]) == 0
+          and
+          gearwatch_revolutions_total offset 5m
+        for: 1m
+        labels:
+          severity: warning
+        annotations:
+          summary: "No revolutions from {{ $labels.asset }}"
+          description: >-
+            The server at {{ $labels.instance }} has received no revolution from asset
+            {{ $labels.asset }} for more than 5 minutes ({{ with printf "time() - gearwatch_last_revolution_timestamp_seconds{instance=%q,asset=%q}" $labels.instance $labels.asset | query }}the last one {{ . | first | value | humanizeDuration }} ago{{ else }}none since the server started{{ end }}):
+            the agent is stopped, cannot reach the server, or the machine is not turning.
+            Its gear is not monitored.
+          runbook: docs/deployment.md#gearwatchagentsilent
+
+      # Frames rejected continuously (every 5-minute window for 10 minutes):
+      # an agent misconfigured (framing, asset id) or a faulty sensor chain.
+      - alert: GearwatchFramesRejected
+        expr: asset_reason:gearwatch_frames_rejected:rate5m > 0
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "Frames from {{ $labels.asset }} rejected: {{ $labels.reason }}"
+          description: >-
+            The server at {{ $labels.instance }} rejects frames from asset {{ $labels.asset }}
+            with reason {{ $labels.reason }} ({{ $value | printf "%.3g" }} frames/s over 5 minutes,
+            for more than 10 minutes). Rejected revolutions are not monitored.
+          runbook: docs/deployment.md#gearwatchframesrejected
+
+      # Learning not finished and not moving for 30 minutes, then 15 more:
+      # the asset is not monitored at all until learning completes.
+      - alert: GearwatchAssetStuckLearning
+        expr: |
+          gearwatch_learning_progress_ratio < 1
+          and
+          changes(gearwatch_learning_progress_ratio[30m]) == 0
+        for: 15m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $labels.asset }} stuck learning ({{ $labels.detector }})"
+          description: >-
+            Detector {{ $labels.detector }} on asset {{ $labels.asset }} has been at
+            {{ $value | humanizePercentage }} of its learning period for more than 45 minutes;
+            it decides nothing until learning completes.
+          runbook: docs/deployment.md#gearwatchassetstucklearning
+
+      # A detector raising in every 5-minute window for 10 minutes; one error
+      # (a single bad revolution) does not alert.
+      - alert: GearwatchDetectorErrors
+        expr: rate(gearwatch_detector_errors_total[5m]) > 0
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "Detector {{ $labels.detector }} failing on {{ $labels.asset }}"
+          description: >-
+            Detector {{ $labels.detector }} on asset {{ $labels.asset }} has kept raising
+            for more than 10 minutes ({{ $value | printf "%.3g" }} errors/s over the last 5 minutes);
+            its C_dd is not updated for the revolutions it fails on.
+          runbook: docs/deployment.md#gearwatchdetectorerrors
+
+      - alert: GearwatchServerDown
+        expr: up{job="gearwatch"} == 0
+        for: 2m
+        labels:
+          severity: warning
+        annotations:
+          summary: "gearwatch server {{ $labels.instance }} down"
+          description: >-
+            Prometheus has failed to scrape the gearwatch server at {{ $labels.instance }}
+            for more than 2 minutes. No asset behind it is monitored.
+          runbook: docs/deployment.md#gearwatchserverdown

@@ -1,0 +1,191 @@
+"""The Grafana provisioning and dashboards: structure, fixed uids, and the metric names used."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from tests.configs.dashboards import (
+    DASHBOARDS_DIR,
+    DATASOURCE_UID,
+    GRAFANA_DIR,
+    iter_panels,
+    known_series,
+    load_dashboards,
+    metric_names,
+    panel_queries,
+    require_tool,
+    substitute,
+)
+
+FLEET = "gearwatch-fleet.json"
+ASSET = "gearwatch-asset.json"
+UIDS = {FLEET: "gearwatch-fleet", ASSET: "gearwatch-asset"}
+
+
+@pytest.fixture(scope="module")
+def dashboards() -> dict[str, dict[str, Any]]:
+    return load_dashboards()
+
+
+def test_both_dashboards_are_shipped(dashboards: dict[str, dict[str, Any]]) -> None:
+    assert set(dashboards) == set(UIDS)
+
+
+@pytest.mark.parametrize("name", sorted(UIDS))
+def test_dashboard_has_fixed_uid_and_no_id(
+    dashboards: dict[str, dict[str, Any]], name: str
+) -> None:
+    dashboard = dashboards[name]
+    assert dashboard["uid"] == UIDS[name]
+    assert len(dashboard["uid"]) <= 40
+    assert "id" not in dashboard, f"{name}: a dashboard id is instance-specific; leave it out"
+    assert dashboard["title"]
+    assert "gearwatch" in dashboard["tags"]
+    assert isinstance(dashboard["schemaVersion"], int)
+
+
+@pytest.mark.parametrize("name", sorted(UIDS))
+def test_every_panel_queries_the_fixed_datasource(
+    dashboards: dict[str, dict[str, Any]], name: str
+) -> None:
+    panels = list(iter_panels(dashboards[name]))
+    assert panels
+    ids = [panel["id"] for panel in panels]
+    assert len(ids) == len(set(ids)), f"{name}: panel ids repeat"
+    for panel in panels:
+        if panel["type"] == "row":
+            continue
+        where = f"{name} / {panel.get('title')!r}"
+        assert panel.get("title"), where
+        assert panel["datasource"] == {"type": "prometheus", "uid": DATASOURCE_UID}, where
+        targets = panel.get("targets", [])
+        assert any(t.get("expr") for t in targets), f"{where}: no target with an expr"
+        ref_ids = [t["refId"] for t in targets]
+        assert len(ref_ids) == len(set(ref_ids)), where
+        for target in targets:
+            assert target["datasource"]["uid"] == DATASOURCE_UID, where
+            assert target.get("expr"), f"{where}: target {target.get('refId')} has no expr"
+
+
+@pytest.mark.parametrize("name", sorted(UIDS))
+def test_every_expr_uses_known_series(dashboards: dict[str, dict[str, Any]], name: str) -> None:
+    """A metric renamed on the server (or misspelt here) fails this test."""
+    known = known_series()
+    for panel in iter_panels(dashboards[name]):
+        for target in panel.get("targets", []):
+            used = metric_names(target["expr"])
+            assert used, f"{name} / {panel['title']!r}: selects no series"
+            unknown = used - known
+            assert not unknown, f"{name} / {panel['title']!r}: unknown series {sorted(unknown)}"
+
+
+def test_metric_names_sees_a_renamed_metric() -> None:
+    expr = 'sum by (asset) (rate(gearwatch_revs_total{asset="$asset"}[5m])) or on () vector(0)'
+    assert metric_names(expr) == {"gearwatch_revs_total"}
+    assert metric_names(expr) - known_series() == {"gearwatch_revs_total"}
+    quantile = "histogram_quantile(0.99, sum by (le) (rate({}[5m])))"
+    bucket = "gearwatch_processing_latency_seconds_bucket"
+    assert metric_names(quantile.format(bucket)) == {bucket}
+    assert metric_names("time() - gearwatch_last_revolution_timestamp_seconds > 3e2") == {
+        "gearwatch_last_revolution_timestamp_seconds"
+    }
+
+
+def test_asset_dashboard_has_the_asset_variable(dashboards: dict[str, dict[str, Any]]) -> None:
+    (variable,) = (v for v in dashboards[ASSET]["templating"]["list"] if v["name"] == "asset")
+    assert variable["type"] == "query"
+    assert variable["datasource"]["uid"] == DATASOURCE_UID
+    assert variable["definition"] == "label_values(gearwatch_revolutions_total, asset)"
+    assert variable["query"]["query"] == "label_values(gearwatch_revolutions_total, asset)"
+    assert not variable["multi"] and not variable["includeAll"]
+
+
+def test_every_asset_panel_selects_the_asset(dashboards: dict[str, dict[str, Any]]) -> None:
+    for panel in iter_panels(dashboards[ASSET]):
+        for target in panel.get("targets", []):
+            assert 'asset="$asset"' in target["expr"], f"{panel['title']!r}: not filtered by $asset"
+
+
+def test_asset_dashboard_shows_the_papers_quantities(dashboards: dict[str, dict[str, Any]]) -> None:
+    panels = list(iter_panels(dashboards[ASSET]))
+    exprs = {p["title"]: " ".join(t["expr"] for t in p["targets"]) for p in panels}
+    (sigma,) = (title for title in exprs if title.startswith("σ_r² against S_d"))
+    assert "gearwatch_residual_variance" in exprs[sigma] and "gearwatch_threshold" in exprs[sigma]
+    timelines = [p for p in panels if p["type"] == "state-timeline"]
+    assert any("gearwatch_cdd" in t["expr"] for p in timelines for t in p["targets"])
+    for detector in ("kurtosis", "cepstrum"):
+        assert any(f'detector="{detector}"' in e and "gearwatch_score" in e for e in exprs.values())
+
+
+def test_fleet_dashboard_covers_the_fleet_view(dashboards: dict[str, dict[str, Any]]) -> None:
+    exprs = " ".join(t["expr"] for p in iter_panels(dashboards[FLEET]) for t in p["targets"])
+    for series in (
+        "gearwatch_cdd",
+        "gearwatch_learning_progress_ratio",
+        "asset:gearwatch_revolutions:rate5m",
+        "asset_reason:gearwatch_frames_rejected:rate5m",
+    ):
+        assert series in exprs, series
+
+
+def test_panel_queries_substitute_every_variable() -> None:
+    queries = list(panel_queries(asset="gearbox-07"))
+    assert {q.dashboard for q in queries} == set(UIDS.values())
+    for query in queries:
+        assert "$" not in query.expr and "[[" not in query.expr, query
+    assert any('asset="gearbox-07"' in q.expr for q in queries)
+    assert substitute(
+        "x[$__rate_interval] ${asset} $asset", {"asset": "a", "__rate_interval": "1m"}
+    ) == ("x[1m] a a")
+
+
+def test_panel_queries_are_valid_promql(tmp_path: Path) -> None:
+    """Promtool parses every panel query (as a recording rule): a typo fails here, offline."""
+    promtool = require_tool("promtool", "prometheus")
+    rules = [
+        {"record": f"dashboard_query_{i}", "expr": query.expr}
+        for i, query in enumerate(panel_queries())
+    ]
+    path = tmp_path / "dashboard-queries.rules.yml"
+    path.write_text(
+        yaml.safe_dump({"groups": [{"name": "dashboards", "rules": rules}]}, allow_unicode=True),
+        encoding="utf-8",
+    )
+    result = subprocess.run(
+        [promtool, "check", "rules", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+# --- provisioning ------------------------------------------------------------
+
+
+def _provisioning(kind: str) -> dict[str, Any]:
+    data = yaml.safe_load((GRAFANA_DIR / "provisioning" / kind / "gearwatch.yml").read_text())
+    assert isinstance(data, dict)
+    assert data["apiVersion"] == 1
+    return data
+
+
+def test_datasource_provisioning() -> None:
+    (source,) = _provisioning("datasources")["datasources"]
+    assert source["uid"] == DATASOURCE_UID
+    assert source["type"] == "prometheus"
+    assert source["url"].startswith("http")
+
+
+def test_dashboard_provisioning_is_a_file_provider() -> None:
+    (provider,) = _provisioning("dashboards")["providers"]
+    assert provider["type"] == "file"
+    assert provider["options"]["path"].startswith("/")
+    assert provider["allowUiUpdates"] is False  # the JSON files are the source of truth
+    assert DASHBOARDS_DIR.is_dir()

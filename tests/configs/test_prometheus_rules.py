@@ -1,0 +1,327 @@
+"""The Prometheus rules: promtool checks and unit tests, and proof the unit tests guard them.
+
+promtool comes from the Debian package ``prometheus``; without it these tests
+skip, except in CI (``CI`` set) where they fail.
+"""
+
+from __future__ import annotations
+
+import copy
+import re
+import shutil
+import subprocess
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from tests.configs.dashboards import (
+    ALERTMANAGER_EXAMPLE,
+    PROMETHEUS_DIR,
+    PROMETHEUS_EXAMPLE,
+    PROMTOOL_TESTS_DIR,
+    REPO,
+    RULES_FILE,
+    known_series,
+    load_rules,
+    metric_names,
+    require_tool,
+)
+
+SEVERITIES = {"page", "warning"}
+DEPLOYMENT_DOC = REPO / "docs" / "deployment.md"
+
+
+@pytest.fixture(scope="module")
+def promtool() -> str:
+    return require_tool("promtool", "prometheus")
+
+
+def run(*argv: str | Path, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [str(a) for a in argv], cwd=cwd, capture_output=True, text=True, timeout=120, check=False
+    )
+
+
+def promtool_tests(directory: Path = PROMTOOL_TESTS_DIR) -> list[Path]:
+    files = sorted(directory.glob("*.yml"))
+    assert files, f"no promtool unit tests in {directory}"
+    return files
+
+
+def alerts(rules: dict[str, Any]) -> list[dict[str, Any]]:
+    return [rule for group in rules["groups"] for rule in group["rules"] if "alert" in rule]
+
+
+def alert(rules: dict[str, Any], name: str) -> dict[str, Any]:
+    (found,) = (rule for rule in alerts(rules) if rule["alert"] == name)
+    return found
+
+
+# --- promtool ---------------------------------------------------------------
+
+
+def test_promtool_check_rules(promtool: str) -> None:
+    result = run(promtool, "check", "rules", RULES_FILE)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_promtool_check_config(promtool: str) -> None:
+    # Also checks the rule files the example config loads, by their relative path.
+    result = run(promtool, "check", "config", PROMETHEUS_EXAMPLE)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "1 rule files found" in result.stdout, result.stdout
+
+
+def test_promtool_test_rules(promtool: str) -> None:
+    result = run(promtool, "test", "rules", *promtool_tests())
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_alertmanager_example_config() -> None:
+    amtool = require_tool("amtool", "prometheus-alertmanager")
+    result = run(amtool, "check-config", ALERTMANAGER_EXAMPLE)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+# --- the unit tests guard the debounce and the asset label --------------------
+
+
+def _without_for(rule: dict[str, Any]) -> None:
+    del rule["for"]
+
+
+def _aggregate_asset_away(rule: dict[str, Any]) -> None:
+    rule["expr"] = f"sum without (asset) ({rule['expr']})"
+
+
+def _blank_asset_label(rule: dict[str, Any]) -> None:
+    rule["expr"] = f'label_replace({rule["expr"]}, "asset", "", "asset", ".*")'
+
+
+def _gauge_only(rule: dict[str, Any]) -> None:
+    # Drop the counter condition: a stale C_dd = 1 of a stopped agent would page.
+    rule["expr"] = 'max_over_time(gearwatch_cdd{detector="optimal_filter"}[2m]) == 1'
+
+
+def _instant_gauge(rule: dict[str, Any]) -> None:
+    # The instant gauge instead of its 2-minute window: one healthy-looking
+    # revolution at a scrape restarts `for:`, and a real fault may never page.
+    rule["expr"] = rule["expr"].replace(
+        'max_over_time(gearwatch_cdd{detector="optimal_filter"}[2m])',
+        'gearwatch_cdd{detector="optimal_filter"}',
+    )
+
+
+def _counters_only(rule: dict[str, Any]) -> None:
+    # Drop the gauge condition: a repaired asset would go on paging for minutes.
+    rule["expr"] = (
+        'asset_detector:gearwatch_revolutions_flagged:ratio_rate10m{detector="optimal_filter"}'
+        " >= 0.5"
+    )
+
+
+def _silent_without_age_guard(rule: dict[str, Any]) -> None:
+    # Drop the `offset` clause: a new asset would alert before its agent starts.
+    rule["expr"] = "increase(gearwatch_revolutions_total[5m]) == 0"
+
+
+def _any_detector(rule: dict[str, Any]) -> None:
+    # Page on the baselines too.
+    rule["expr"] = rule["expr"].replace('{detector="optimal_filter"}', "")
+
+
+FAULT_CASE = "a sustained fault pages after the debounce, with the asset label"
+SILENT_CASE = "a silent agent fires after the configured time"
+
+# mutation -> (alert, how it is weakened, the unit test case that must catch it)
+MUTATIONS: dict[str, tuple[str, Callable[[dict[str, Any]], None], str]] = {
+    "GearToothFault without for": ("GearToothFault", _without_for, FAULT_CASE),
+    "GearToothFault sum without (asset)": ("GearToothFault", _aggregate_asset_away, FAULT_CASE),
+    "GearToothFault asset label blanked": ("GearToothFault", _blank_asset_label, FAULT_CASE),
+    "GearToothFault gauge only": (
+        "GearToothFault",
+        _gauge_only,
+        "a flagged last revolution before the agent stopped does not page",
+    ),
+    "GearToothFault counters only": (
+        "GearToothFault",
+        _counters_only,
+        "a recovered asset resolves",
+    ),
+    "GearToothFault on the instant gauge": (
+        "GearToothFault",
+        _instant_gauge,
+        "a fault flagging most but not all revolutions pages although the gauge flickers",
+    ),
+    "GearToothFault on every detector": ("GearToothFault", _any_detector, "baselines stay quiet"),
+    "GearwatchAgentSilent without for": ("GearwatchAgentSilent", _without_for, SILENT_CASE),
+    "GearwatchAgentSilent sum without (asset)": (
+        "GearwatchAgentSilent",
+        _aggregate_asset_away,
+        SILENT_CASE,
+    ),
+    "GearwatchAgentSilent without the offset guard": (
+        "GearwatchAgentSilent",
+        _silent_without_age_guard,
+        "an asset that has sent nothing since the server started fires too",
+    ),
+    "GearwatchFramesRejected without for": (
+        "GearwatchFramesRejected",
+        _without_for,
+        "frames rejected continuously fire",
+    ),
+    "GearwatchAssetStuckLearning without for": (
+        "GearwatchAssetStuckLearning",
+        _without_for,
+        "an asset whose learning does not progress fires",
+    ),
+    "GearwatchDetectorErrors without for": (
+        "GearwatchDetectorErrors",
+        _without_for,
+        "a detector raising continuously fires",
+    ),
+    "GearwatchServerDown without for": (
+        "GearwatchServerDown",
+        _without_for,
+        "a server that cannot be scraped for 2 minutes fires",
+    ),
+}
+
+
+@pytest.mark.parametrize("mutation", sorted(MUTATIONS))
+def test_unit_tests_fail_on_a_weakened_rule(promtool: str, tmp_path: Path, mutation: str) -> None:
+    """A copy of the rules with one alert weakened must still load but fail its unit tests."""
+    name, mutate, case = MUTATIONS[mutation]
+    shutil.copytree(PROMETHEUS_DIR, tmp_path, dirs_exist_ok=True)
+    rules = load_rules(RULES_FILE)
+    weakened = copy.deepcopy(rules)
+    mutate(alert(weakened, name))
+    assert weakened != rules
+    mutated_file = tmp_path / RULES_FILE.name
+    mutated_file.write_text(
+        yaml.safe_dump(weakened, allow_unicode=True, sort_keys=False), encoding="utf-8"
+    )
+
+    checked = run(promtool, "check", "rules", mutated_file)
+    assert checked.returncode == 0, f"the mutation broke the file itself:\n{checked.stdout}"
+    tested = run(promtool, "test", "rules", *promtool_tests(tmp_path / "tests"))
+    output = tested.stdout + tested.stderr
+    assert tested.returncode != 0, f"promtool unit tests still pass with {mutation!r}:\n{output}"
+    assert f"alertname: {name}" in output, output
+    failed_cases = re.findall(r"^\s*name: (.*),$", output, flags=re.MULTILINE)
+    assert any(case in failed for failed in failed_cases), (case, failed_cases)
+
+
+# --- the rules file itself ---------------------------------------------------
+
+
+def test_alerts_are_camel_case_with_severity_and_annotations() -> None:
+    names = [rule["alert"] for rule in alerts(load_rules())]
+    assert len(names) == len(set(names)), names
+    for rule in alerts(load_rules()):
+        name = rule["alert"]
+        assert re.fullmatch(r"(?:[A-Z][a-z0-9]+)+", name), f"{name}: not CamelCase"
+        assert rule.get("labels", {}).get("severity") in SEVERITIES, name
+        annotations = rule.get("annotations", {})
+        for key in ("summary", "description", "runbook"):
+            assert annotations.get(key), f"{name}: no {key} annotation"
+        assert "$labels.asset" in annotations["summary"] or name == "GearwatchServerDown", name
+
+
+def test_only_the_gear_fault_pages() -> None:
+    paging = {
+        rule["alert"] for rule in alerts(load_rules()) if rule["labels"]["severity"] == "page"
+    }
+    assert paging == {"GearToothFault"}
+
+
+def test_the_expected_alerts_exist_and_are_debounced() -> None:
+    rules = load_rules()
+    expected = {
+        "GearToothFault",
+        "GearwatchAgentSilent",
+        "GearwatchFramesRejected",
+        "GearwatchAssetStuckLearning",
+        "GearwatchDetectorErrors",
+        "GearwatchServerDown",
+    }
+    assert expected <= {rule["alert"] for rule in alerts(rules)}
+    for rule in alerts(rules):
+        assert rule.get("for"), f"{rule['alert']}: no for:"
+    fault = alert(rules, "GearToothFault")
+    assert 'detector="optimal_filter"' in fault["expr"]
+    assert "gearwatch_cdd" in fault["expr"]
+    assert "gearwatch_revolutions_flagged" in fault["expr"]
+
+
+def _github_anchors(markdown: str) -> set[str]:
+    anchors = set()
+    for heading in re.findall(r"^#{1,6}\s+(.+?)\s*#*\s*$", markdown, flags=re.MULTILINE):
+        slug = re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+        anchors.add(slug)
+    return anchors
+
+
+def test_runbook_annotations_point_at_sections_of_the_deployment_doc() -> None:
+    anchors = _github_anchors(DEPLOYMENT_DOC.read_text(encoding="utf-8"))
+    for rule in alerts(load_rules()):
+        runbook = rule["annotations"]["runbook"]
+        path, _, anchor = runbook.partition("#")
+        assert path == "docs/deployment.md", runbook
+        assert anchor in anchors, f"{rule['alert']}: no section #{anchor} in {DEPLOYMENT_DOC}"
+
+
+def test_every_alert_has_promtool_unit_tests() -> None:
+    tested: set[str] = set()
+    for path in promtool_tests():
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        assert data["rule_files"] == ["../gearwatch.rules.yml"], path
+        for case in data["tests"]:
+            for check in case.get("alert_rule_test", []):
+                tested.add(check["alertname"])
+                if check.get("exp_alerts"):
+                    # Firing checks name the asset (except the server-wide alert).
+                    for exp in check["exp_alerts"]:
+                        if check["alertname"] != "GearwatchServerDown":
+                            assert "asset" in exp["exp_labels"], (path, case["name"])
+    missing = {rule["alert"] for rule in alerts(load_rules())} - tested
+    assert not missing, f"alerts without a promtool unit test: {sorted(missing)}"
+
+
+def test_rules_use_only_exported_or_recorded_series() -> None:
+    known = known_series()
+    for group in load_rules()["groups"]:
+        for rule in group["rules"]:
+            used = metric_names(rule["expr"])
+            assert used, f"{rule}: selects no series"
+            unknown = used - known
+            assert not unknown, f"{rule.get('alert') or rule.get('record')}: unknown {unknown}"
+
+
+def test_recording_rules_follow_the_naming_convention() -> None:
+    for group in load_rules()["groups"]:
+        for rule in group["rules"]:
+            if "record" in rule:
+                level, metric, operations = rule["record"].split(":")
+                assert level and operations, rule["record"]
+                assert metric.startswith("gearwatch_"), rule["record"]
+
+
+def test_alerts_see_recording_rules_of_the_same_evaluation() -> None:
+    """A recorded series an alert uses is defined before it, in its group.
+
+    Groups are evaluated independently (in promtool in no fixed order): an alert
+    in another group would read the recording of the previous evaluation, and
+    the unit tests' exact values would depend on the order.
+    """
+    for group in load_rules()["groups"]:
+        recorded: set[str] = set()
+        for rule in group["rules"]:
+            if "record" in rule:
+                recorded.add(rule["record"])
+                continue
+            used = {name for name in metric_names(rule["expr"]) if ":" in name}
+            assert used <= recorded, f"{rule['alert']}: {used - recorded} not recorded before it"
