@@ -1,0 +1,74 @@
+"""The README's plugin guide, followed to the letter, gives a working plugin package.
+
+Its code blocks are the package: extract them, install the package into a
+private folder, run its conformance test and find it through its entry point.
+A change to the plugin API that the guide does not follow fails here.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _guide_blocks() -> dict[str, list[str]]:
+    text = README.read_text(encoding="utf-8")
+    section = text[text.index("## Writing a detector plugin") :]
+    section = section[: section.index("\n## ", 1)]
+    blocks: dict[str, list[str]] = {}
+    for language, body in re.findall(r"```(\w*)\n(.*?)```", section, re.S):
+        blocks.setdefault(language, []).append(body)
+    return blocks
+
+
+def test_plugin_guide_builds_a_working_package(tmp_path: Path) -> None:
+    blocks = _guide_blocks()
+    package = tmp_path / "gearwatch-peak"
+    (package / "src" / "gearwatch_peak").mkdir(parents=True)
+    (package / "tests").mkdir()
+    detector, conformance = blocks["python"]
+    (package / "src" / "gearwatch_peak" / "__init__.py").write_text(detector)
+    (package / "tests" / "test_conformance.py").write_text(conformance)
+    (package / "pyproject.toml").write_text(blocks["toml"][0])
+    site = tmp_path / "site"
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--no-deps",
+            "--no-build-isolation",
+            "--target",
+            str(site),
+            str(package),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    kit = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(package / "tests")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert kit.returncode == 0, kit.stdout + kit.stderr
+    listing = subprocess.run(
+        [sys.executable, "-m", "gearwatch.server.cli", "plugins"],
+        check=True,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    ).stdout
+    assert re.search(r"^crest_factor\s+entry point gearwatch-peak==0\.1\.0\s", listing, re.M)
