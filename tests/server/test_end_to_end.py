@@ -13,6 +13,7 @@ import sys
 import urllib.request
 from pathlib import Path
 
+import numpy as np
 import pytest
 from prometheus_client import CollectorRegistry
 from prometheus_client.parser import text_string_to_metric_families
@@ -22,6 +23,9 @@ from gearwatch.agent.simulator import GearboxModel
 from gearwatch.server.app import ServerApp
 from gearwatch.server.config import load_server_config
 from gearwatch.server.plugin_host import PluginHost
+from gearwatch.server.store import SqliteStateStore
+from gearwatch.v1 import ingest_pb2
+from tests.server.test_grpc_service import RawStream, frame
 
 pytestmark = pytest.mark.integration
 
@@ -179,3 +183,63 @@ def test_status_and_relearn_through_the_admin_service(
     assert "learns anew" in next(
         line for line in offline.stdout.splitlines() if line.startswith("gb ")
     )
+
+
+def test_bad_frames_are_rejected_counted_and_change_no_state(tmp_path: Path) -> None:
+    """Each bad-frame class, against the real ingest and store: rejected, counted, no effect."""
+    config_file = tmp_path / "server.yaml"
+    config_file.write_text(
+        "unknown_assets: refuse\nassets: {gb: {learn_revolutions: 4}}\n"
+        "grpc: {listen: '127.0.0.1:0'}\nmetrics: {listen: '127.0.0.1:0'}\n"
+        f"state: {{path: '{tmp_path / 'state.sqlite'}'}}\n"
+    )
+    config = load_server_config(config_file)
+    rng = np.random.default_rng(0)
+    good = [frame(i, "gb", rng.standard_normal(64)) for i in range(6)]
+    bad_length = frame(6, "gb", rng.standard_normal(65))
+    nan = frame(7, "gb", np.where(np.arange(64) == 3, np.nan, 1.0))
+    odd_bytes = frame(8, "gb", rng.standard_normal(64))
+    odd_bytes.samples = odd_bytes.samples[:-1]
+    backwards = frame(2, "gb", rng.standard_normal(64))
+    unknown = frame(0, "other", rng.standard_normal(64))
+    with ServerApp(config, registry=CollectorRegistry(), host=PluginHost(autoload=False)) as app:
+        stream = RawStream(f"127.0.0.1:{app.grpc_port}")
+        try:
+            welcome = stream.hello("gb", "other")
+            assert list(welcome.refused_assets) == ["other"]
+            assert not stream.batch(*good).rejections
+            with SqliteStateStore(tmp_path / "state.sqlite") as store:
+                before = store.load("gb")
+            ack = stream.batch(bad_length, nan, odd_bytes, backwards, unknown)
+            reasons = [_reason_name(r) for r in ack.rejections]
+            assert reasons == [
+                "wrong_length",
+                "non_finite",
+                "bad_byte_count",
+                "sequence_backwards",
+                "unknown_asset",
+            ]
+            with SqliteStateStore(tmp_path / "state.sqlite") as store:
+                after = store.load("gb")
+            assert before is not None and after is not None
+            assert after.pipeline_state == before.pipeline_state
+            assert after.last_sequence == 5
+            follow_up = stream.batch(frame(9, "gb", rng.standard_normal(64)))  # stream goes on
+            assert not follow_up.rejections
+            assert [(p.asset, p.committed_sequence) for p in follow_up.committed] == [("gb", 9)]
+        finally:
+            stream.close()
+        m = _metrics(app)
+    for asset, reason in (
+        ("gb", "wrong_length"),
+        ("gb", "non_finite"),
+        ("gb", "bad_byte_count"),
+        ("gb", "sequence_backwards"),
+        ("_unknown", "unknown_asset"),
+    ):
+        assert _get(m, "gearwatch_frames_rejected_total", asset=asset, reason=reason) == 1
+    assert _get(m, "gearwatch_revolutions_total", asset="gb") == 7
+
+
+def _reason_name(rejection: ingest_pb2.Rejection) -> str:
+    return str(ingest_pb2.Rejection.Reason.Name(rejection.reason)).lower()
