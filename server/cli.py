@@ -14,11 +14,22 @@ from collections.abc import Sequence
 
 from gearwatch.agent import cli as agent_cli
 from gearwatch.agent import simulate_cli
-from gearwatch.server import admin_cli, demo, plugins_cli, replay_cli, server_cli
+from gearwatch.server import admin_cli, certs_cli, demo, plugins_cli, replay_cli, server_cli
+from gearwatch.server.evaluation import cli as evaluate_cli
 
 __all__ = ["build_parser", "main"]
 
-_COMMANDS = (demo, simulate_cli, replay_cli, plugins_cli, server_cli, agent_cli, admin_cli)
+_COMMANDS = (
+    demo,
+    simulate_cli,
+    replay_cli,
+    evaluate_cli,
+    plugins_cli,
+    server_cli,
+    agent_cli,
+    admin_cli,
+    certs_cli,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
