@@ -21,12 +21,14 @@ from __future__ import annotations
 
 import math
 import re
+import socket
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from gearwatch.agent.credentials import ClientTlsConfig, parse_client_tls, parse_token_file
 from gearwatch.agent.yaml_file import ConfigError
 from gearwatch.agent.yaml_file import load_yaml as read_yaml
 
@@ -214,7 +216,8 @@ class AgentConfig:
     """One agent: server target, asset, source, framing, batching, buffer, connect timeout.
 
     ``connect_timeout_seconds`` bounds an outage (and the first connection):
-    past it the agent gives up; ``None`` retries for ever.
+    past it the agent gives up; ``None`` retries for ever. ``tls`` and
+    ``token_file`` say how it proves itself (``gearwatch.agent.credentials``).
     """
 
     server: str
@@ -226,6 +229,8 @@ class AgentConfig:
     buffer: BufferConfig = BufferConfig()
     connect_timeout_seconds: float | None = 30.0
     origin: str = "command line"
+    tls: ClientTlsConfig | None = None
+    token_file: Path | None = None
 
 
 def _server(opts: Options) -> str:
@@ -303,16 +308,19 @@ def parse_config(data: Any, origin: str) -> AgentConfig:
         raise ConfigError(f"{origin}: expected a mapping at the top level, got {data!r}")
     opts = Options(data, origin)
     batch = _batch(opts.section("batch"))
+    tls = parse_client_tls(opts)
     config = AgentConfig(
         server=_server(opts),
         asset=_asset(opts),
         source=_source(opts),
-        agent_id=opts.raw("agent_id", ""),
+        agent_id=opts.raw("agent_id", socket.gethostname()),
         framing=_framing(opts.section("framing")),
         batch=batch,
         buffer=_buffer(opts.section("buffer"), batch),
         connect_timeout_seconds=opts.optional_number("connect_timeout_seconds", 30.0),
         origin=origin,
+        tls=tls,
+        token_file=parse_token_file(opts, tls),
     )
     if not isinstance(config.agent_id, str):
         raise opts.error("agent_id", "a string", config.agent_id)

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from importlib import metadata
 
 import numpy as np
-from prometheus_client import CollectorRegistry, Histogram
+from prometheus_client import CollectorRegistry, Histogram, disable_created_metrics
 from prometheus_client.gc_collector import GCCollector
 from prometheus_client.metrics_core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.platform_collector import PlatformCollector
@@ -41,6 +41,10 @@ __all__ = [
     "ServerMetrics",
     "default_registry",
 ]
+
+# The `_created` series prometheus_client adds to histograms and counters carry no
+# information a scrape needs and would be one more name for dashboards to ignore.
+disable_created_metrics()
 
 RESIDUAL_VARIANCE_EXTRA = "residual_variance"
 """The `DetectorResults.extras` key exported as ``gearwatch_residual_variance``."""

@@ -77,6 +77,7 @@ _GAUGES = (
     "gearwatch_learning_progress_ratio",
     "gearwatch_last_revolution_timestamp_seconds",
     "gearwatch_assets",
+    "gearwatch_connected_agents",
     "gearwatch_build_info",
 )
 _COUNTERS = (
