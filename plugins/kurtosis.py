@@ -26,8 +26,9 @@ def kurtosis_per_row(block: Block) -> np.ndarray:
     1.0
     """
     centred = block - block.mean(axis=1, keepdims=True)
-    m2 = np.mean(centred**2, axis=1)
-    m4 = np.mean(centred**4, axis=1)
+    squared = centred * centred  # not ``centred**4``: a float power is ~10x slower
+    m2 = np.mean(squared, axis=1)
+    m4 = np.mean(squared * squared, axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(m2 > 0, m4 / (m2 * m2), 0.0)
 
