@@ -26,6 +26,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from gearwatch.agent._stores import open_store
 from gearwatch.agent.config import (
     AgentConfig,
     ConfigError,
@@ -33,6 +34,8 @@ from gearwatch.agent.config import (
     read_yaml,
     with_overrides,
 )
+from gearwatch.agent.credentials import add_security_arguments, load_security, security_overrides
+from gearwatch.agent.disk_buffer import DiskBufferError
 from gearwatch.agent.sources import build_source
 from gearwatch.agent.transport import (
     ServerUnreachableError,
@@ -106,8 +109,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     link.add_argument("--max-latency", type=float, metavar="S", help="batch wait bound (0.5)")
     link.add_argument("--buffer-revolutions", type=int, metavar="N", help="unacked kept (4096)")
     link.add_argument(
+        "--buffer-dir", metavar="DIR", help="keep unacknowledged revolutions on disk in DIR"
+    )
+    link.add_argument(
+        "--buffer-max-bytes", type=int, metavar="N", help="disk buffer bound (256 MiB)"
+    )
+    link.add_argument(
+        "--buffer-fsync", choices=["always", "batch", "never"], help="disk buffer fsync (batch)"
+    )
+    link.add_argument(
         "--connect-timeout", type=float, metavar="S", help="longest outage before giving up (30)"
     )
+    add_security_arguments(parser)
 
 
 def register(subparsers: Any) -> None:
@@ -144,9 +157,13 @@ def _overrides(args: argparse.Namespace, base: Any) -> dict[str, Any]:
         "batch.revolutions": args.batch_revolutions,
         "batch.max_latency_seconds": args.max_latency,
         "buffer.max_revolutions": args.buffer_revolutions,
+        "buffer.path": args.buffer_dir,
+        "buffer.max_bytes": args.buffer_max_bytes,
+        "buffer.fsync": args.buffer_fsync,
         "connect_timeout_seconds": args.connect_timeout,
     }
     out.update({key: value for key, value in pairs.items() if value is not None})
+    out.update(security_overrides(args, base))
     return out
 
 
@@ -191,6 +208,12 @@ def _report(config: AgentConfig, result: TransportResult) -> int:
         f"{result.rejected_total} rejected ({result.resent} resent, "
         f"{result.reconnects} reconnects)"
     )
+    if result.dropped or result.damaged:
+        print(
+            f"{_PROG}: the buffer lost {result.dropped} revolutions (full) and found "
+            f"{result.damaged} damaged; both were reported to the server",
+            file=sys.stderr,
+        )
     if result.rejected_total:
         print(f"{_PROG}: the server rejected {result.rejected_total} revolutions:", file=sys.stderr)
         for reason, count in sorted(result.rejected.items()):
@@ -210,9 +233,15 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = config_from_args(args)
         source = build_source(config.source, config.framing)
+        security = load_security(config.tls, config.token_file, where=config.origin)
     except ConfigError as exc:
         print(f"{_PROG}: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    try:
+        store = open_store(config.buffer, config.asset)
+    except DiskBufferError as exc:
+        print(f"{_PROG}: {exc}", file=sys.stderr)
+        return EXIT_FATAL
     timeout = config.connect_timeout_seconds
     client = StreamClient(
         config.server,
@@ -223,6 +252,8 @@ def run(args: argparse.Namespace) -> int:
         max_buffer_revolutions=config.buffer.max_revolutions,
         connect_timeout_seconds=timeout,
         handshake_timeout_seconds=10.0 if timeout is None else min(10.0, timeout),
+        security=security,
+        store=store,
     )
     try:
         with _signals(client):
@@ -233,6 +264,9 @@ def run(args: argparse.Namespace) -> int:
     except TransportError as exc:
         print(f"{_PROG}: {exc}", file=sys.stderr)
         return EXIT_FATAL
+    finally:
+        if store is not None:
+            store.close()
     return _report(config, result)
 
 

@@ -8,7 +8,7 @@ come from and how they are cut and batched (``configs/agent.example.yaml``)::
     source: {type: simulator, rate: max, revolutions_per_day: 2000}
     framing: {samples_per_rev: 1200, rpm: 1000}
     batch: {revolutions: 16, max_latency_seconds: 0.5}
-    buffer: {max_revolutions: 4096}
+    buffer: {type: disk, path: /var/lib/gearwatch/buffer/gearbox-1, max_bytes: 268435456}
     connect_timeout_seconds: 30
 
 Files are parsed with ``yaml.safe_load`` only. Every error names the file, the
@@ -23,7 +23,7 @@ import math
 import re
 import socket
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -33,6 +33,8 @@ from gearwatch.agent.yaml_file import ConfigError
 from gearwatch.agent.yaml_file import load_yaml as read_yaml
 
 __all__ = [
+    "DEFAULT_BUFFER_BYTES",
+    "MIN_BUFFER_BYTES",
     "AgentConfig",
     "BatchConfig",
     "BufferConfig",
@@ -189,11 +191,32 @@ class BatchConfig:
     max_latency_seconds: float = 0.5
 
 
+DEFAULT_BUFFER_BYTES = 256 * 1024 * 1024
+"""Default bound of a disk buffer: about 52 000 revolutions of 1200 samples (51 min at 17/s)."""
+
+MIN_BUFFER_BYTES = 1024 * 1024
+
+
 @dataclass(frozen=True)
 class BufferConfig:
-    """Unacknowledged revolutions kept in memory; when full the source waits (backpressure)."""
+    """Where unacknowledged revolutions wait for their acknowledgement.
+
+    ``type: memory`` keeps up to ``max_revolutions``; when full the source
+    waits (backpressure): right for replays of recordings, which lose nothing
+    by pausing. ``type: disk`` keeps them in the folder ``path`` (one per
+    agent), at most ``max_bytes``, survives a crash, and when full drops the
+    oldest, reported to the server as a gap: right for a live sensor, which
+    cannot be paused. ``fsync`` is ``always``, ``batch`` or ``never``
+    (`gearwatch.agent.disk_buffer`). ``type`` defaults to ``disk`` when
+    ``path`` is given, else ``memory``; a relative ``path`` is taken from the
+    working directory.
+    """
 
     max_revolutions: int = 4096
+    type: str = "memory"
+    path: Path | None = None
+    max_bytes: int = DEFAULT_BUFFER_BYTES
+    fsync: str = "batch"
 
 
 @dataclass(frozen=True)
@@ -223,7 +246,8 @@ class AgentConfig:
     server: str
     asset: str
     source: SourceConfig
-    agent_id: str = ""
+    agent_id: str = field(default_factory=socket.gethostname)
+    """Names the agent in the server's log; the host name unless configured."""
     framing: FramingConfig = FramingConfig()
     batch: BatchConfig = BatchConfig()
     buffer: BufferConfig = BufferConfig()
@@ -245,7 +269,7 @@ def _server(opts: Options) -> str:
 
 def _asset(opts: Options) -> str:
     asset = opts.string("asset")
-    if not _ASSET_ID.match(asset):
+    if not _ASSET_ID.fullmatch(asset):  # not match: "$" would pass a trailing newline
         raise opts.error(
             "asset", "1 to 128 letters, digits and '._:-', starting with a letter or digit", asset
         )
@@ -271,7 +295,41 @@ def _batch(opts: Options) -> BatchConfig:
     return batch
 
 
+def _only_for(opts: Options, keys: tuple[str, ...], kind: str) -> None:
+    for key in keys:
+        if key in opts.mapping():
+            raise opts.error(key, f"no value: it applies to type {kind}", opts.raw(key, None))
+
+
+def _disk_buffer(opts: Options) -> BufferConfig:
+    _only_for(opts, ("max_revolutions",), "memory")
+    path = opts.optional_string("path")
+    if path is None:
+        raise opts.error("path", "the folder of the disk buffer (type disk)")
+    fsync = opts.string("fsync", "batch")
+    if fsync not in ("always", "batch", "never"):
+        raise opts.error("fsync", "always, batch or never", fsync)
+    try:
+        folder = Path(path).expanduser().absolute()
+    except RuntimeError:  # "~name" of a user this system does not know
+        raise opts.error("path", "a folder (no home folder for its ~user)", path) from None
+    buffer = BufferConfig(
+        type="disk",
+        path=folder,
+        max_bytes=opts.integer("max_bytes", DEFAULT_BUFFER_BYTES, minimum=MIN_BUFFER_BYTES),
+        fsync=fsync,
+    )
+    opts.done()
+    return buffer
+
+
 def _buffer(opts: Options, batch: BatchConfig) -> BufferConfig:
+    kind = opts.string("type", "disk" if opts.raw("path", None) is not None else "memory")
+    if kind == "disk":
+        return _disk_buffer(opts)
+    if kind != "memory":
+        raise opts.error("type", "memory or disk", kind)
+    _only_for(opts, ("path", "max_bytes", "fsync"), "disk")
     buffer = BufferConfig(max_revolutions=opts.integer("max_revolutions", 4096, minimum=1))
     opts.done()
     if buffer.max_revolutions < batch.revolutions:

@@ -7,11 +7,13 @@ Numbering resumes right after it (0 on a fresh server). Revolutions travel in
 batches of up to ``batch_revolutions``; a partial batch leaves once its oldest
 revolution has waited ``max_latency_seconds``.
 
-Every revolution stays in a bounded in-memory buffer until an Ack says it is
-committed (or rejected). When the buffer is full the source is paused, not
-dropped from: backpressure, logged. After a reconnect the Welcome says what
-the server committed meanwhile; the rest is sent again under the same
-sequence numbers, so the server applies each revolution once.
+Every revolution stays in a buffer until an Ack says it is committed (or
+rejected): in memory (when full the source is paused, not dropped from:
+backpressure, logged), or in a `gearwatch.agent.disk_buffer.DiskBuffer` that
+survives a crash (when full its oldest revolutions go, reported to the server
+as a gap). After a reconnect the Welcome says what the server committed
+meanwhile; the rest is sent again under the same sequence numbers, so the
+server applies each revolution once (`gearwatch.agent._send_buffer`).
 
 Reconnects wait with jittered exponential backoff (0.2 s doubling to 10 s) and
 happen only for UNAVAILABLE, DEADLINE_EXCEEDED and RESOURCE_EXHAUSTED; any
@@ -25,15 +27,16 @@ import logging
 import random
 import threading
 import time
-from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
-from itertools import islice
 from typing import TYPE_CHECKING, cast
 
 import grpc
 import numpy as np
 
+from gearwatch.agent._send_buffer import SendBuffer
+from gearwatch.agent._stores import MemoryStore, RecordStore, encode_revolution
+from gearwatch.agent.credentials import ChannelSecurity, open_channel
 from gearwatch.agent.sources import RevolutionBlock
 from gearwatch.v1 import ingest_pb2
 
@@ -73,10 +76,6 @@ RETRYABLE = frozenset(
 """Status codes worth reconnecting for; every other one ends the agent."""
 
 _STREAM_PATH = "/{}/{}".format(ingest_pb2.DESCRIPTOR.services_by_name["Ingest"].full_name, "Stream")
-_REASONS = {
-    value.number: value.name.lower()
-    for value in ingest_pb2.Rejection.DESCRIPTOR.enum_types_by_name["Reason"].values
-}
 
 
 class TransportError(RuntimeError):
@@ -108,6 +107,10 @@ class TransportResult:
     reconnects: int
     unacknowledged: int
     next_sequence: int | None
+    dropped: int = 0
+    """Revolutions the buffer gave up unacknowledged (full disk buffer: oldest first)."""
+    damaged: int = 0
+    """Records found damaged in the disk buffer (on recovery or on reading)."""
 
     @property
     def rejected_total(self) -> int:
@@ -130,202 +133,6 @@ class Backoff:
         """Seconds to wait before reconnect attempt ``attempt`` (0 is the first retry)."""
         ceiling = min(self.cap, self.base * 2.0 ** min(attempt, 32))
         return ceiling / 2 + self.rng.uniform(0, ceiling / 2)
-
-
-@dataclass
-class _Entry:
-    samples: bytes
-    samples_per_rev: int
-    timestamp_ns: int
-    speed_rpm: float | None
-    enqueued: float
-    sequence: int | None = None
-
-    def to_proto(self, asset: str) -> ingest_pb2.Frame:
-        assert self.sequence is not None
-        return ingest_pb2.Frame(
-            asset=asset,
-            sequence=self.sequence,
-            samples_per_rev=self.samples_per_rev,
-            timestamp_unix_nano=self.timestamp_ns,
-            speed_rpm=self.speed_rpm,
-            samples=self.samples,
-        )
-
-
-class _Buffer:
-    """Unacknowledged revolutions, oldest first; the first ``_sent`` went out on this stream.
-
-    Sequence numbers are given when a revolution is first sent (only then is the
-    server's position known) and never change after that.
-    """
-
-    def __init__(self, asset: str, capacity: int) -> None:
-        self.asset = asset
-        self.capacity = capacity
-        self.cond = threading.Condition()
-        self._entries: deque[_Entry] = deque()
-        self._sent = 0
-        self._next: int | None = None
-        self._generation = 0
-        self._welcomed = False
-        self._source_done = False
-        self._in_flight: deque[int] = deque()  # last sequence of each unacked batch
-        self.counts: Counter[str] = Counter()
-        self.rejected: Counter[str] = Counter()
-        self.examples: dict[str, str] = {}
-
-    def put(self, entry: _Entry, stopping: threading.Event) -> bool:
-        """Append ``entry``, waiting while full; ``False`` if stopped meanwhile."""
-        with self.cond:
-            if len(self._entries) >= self.capacity and not stopping.is_set():
-                log.warning(
-                    "asset %s: %d revolutions unacknowledged (buffer full): source paused",
-                    self.asset,
-                    len(self._entries),
-                )
-                while len(self._entries) >= self.capacity and not stopping.is_set():
-                    self.cond.wait(0.5)
-                log.info("asset %s: buffer has room again: source resumed", self.asset)
-            if stopping.is_set():
-                return False
-            self._entries.append(entry)
-            self.cond.notify_all()
-            return True
-
-    def finish_source(self) -> None:
-        with self.cond:
-            self._source_done = True
-            self.cond.notify_all()
-
-    @property
-    def finished(self) -> bool:
-        with self.cond:
-            return self._source_done and not self._entries
-
-    def open(self) -> int:
-        """Start a new stream: the old one's request generator stops."""
-        with self.cond:
-            self._generation += 1
-            self._welcomed = False
-            self.cond.notify_all()
-            return self._generation
-
-    def close(self, generation: int) -> None:
-        with self.cond:
-            if generation == self._generation:
-                self._generation += 1
-                self._welcomed = False
-                self.cond.notify_all()
-
-    def welcome(self, position: ingest_pb2.AssetPosition | None) -> None:
-        """Drop what the server committed, resume numbering after it, resend the rest."""
-        with self.cond:
-            committed = position.committed_sequence if position and position.has_committed else None
-            while self._entries and self._entries[0].sequence is not None:
-                seq = self._entries[0].sequence
-                if committed is None or seq > committed:
-                    break
-                self._entries.popleft()
-                self.counts["acknowledged"] += 1
-            start = 0 if committed is None else committed + 1
-            if self._next is None or start > self._next:
-                if self._next is not None:
-                    log.warning("asset %s: server is at %d, ahead of this agent", self.asset, start)
-                self._next = start
-            self._sent = 0
-            self._in_flight.clear()
-            self._welcomed = True
-            self.cond.notify_all()
-
-    def ack(self, ack: ingest_pb2.Ack) -> None:
-        """Forget every revolution the Ack commits or rejects."""
-        committed: int | None = None
-        for position in ack.committed:
-            if position.asset == self.asset and position.has_committed:
-                committed = position.committed_sequence
-        rejected = {r.sequence: r for r in ack.rejections if r.asset == self.asset}
-        with self.cond:
-            upto = self._in_flight.popleft() if self._in_flight else -1
-            while self._entries and self._entries[0].sequence is not None:
-                seq = self._entries[0].sequence
-                if seq in rejected:
-                    r = rejected[seq]
-                    self._reject(_REASONS.get(r.reason, f"reason_{r.reason}"), seq, r.message)
-                elif committed is not None and seq <= committed:
-                    self.counts["acknowledged"] += 1
-                elif seq <= upto:  # the server broke the contract: never wait for it
-                    self._reject("unaccounted", seq, "neither committed nor rejected in its ack")
-                else:
-                    break
-                self._entries.popleft()
-                self._sent = max(0, self._sent - 1)
-            self.cond.notify_all()
-
-    def _reject(self, reason: str, sequence: int, message: str) -> None:
-        self.rejected[reason] += 1
-        if self.rejected[reason] <= 3:
-            log.warning(
-                "asset %s: frame %d rejected (%s): %s", self.asset, sequence, reason, message
-            )
-        self.examples.setdefault(reason, message)
-
-    def take(
-        self, generation: int, most: int, latency: float, max_bytes: int
-    ) -> list[_Entry] | None:
-        """The next batch for stream ``generation``, waiting for it; ``None`` ends the stream.
-
-        A batch leaves full (``most`` revolutions, fewer if they would not fit in
-        ``max_bytes``), or partial once its oldest revolution waited ``latency``
-        seconds, or partial when the source has ended.
-        """
-        with self.cond:
-            while generation == self._generation:
-                if self._welcomed:
-                    unsent = len(self._entries) - self._sent
-                    if unsent == 0 and self._source_done and not self._entries:
-                        return None
-                    wait = 1.0
-                    if unsent:
-                        oldest = self._entries[self._sent]
-                        most = max(1, min(most, max_bytes // (len(oldest.samples) + 64)))
-                        age = time.monotonic() - oldest.enqueued
-                        if unsent >= most or self._source_done or age >= latency:
-                            return self._number(min(most, unsent))
-                        wait = latency - age
-                    self.cond.wait(wait)
-                else:
-                    self.cond.wait(1.0)
-            return None
-
-    def _number(self, count: int) -> list[_Entry]:
-        assert self._next is not None
-        batch = list(islice(self._entries, self._sent, self._sent + count))
-        for entry in batch:
-            if entry.sequence is None:
-                entry.sequence = self._next
-                self._next += 1
-                self.counts["sent"] += 1
-            else:
-                self.counts["resent"] += 1
-        self._sent += count
-        last = batch[-1].sequence
-        assert last is not None
-        self._in_flight.append(last)
-        return batch
-
-    def result(self, reconnects: int) -> TransportResult:
-        with self.cond:
-            return TransportResult(
-                sent=self.counts["sent"],
-                resent=self.counts["resent"],
-                acknowledged=self.counts["acknowledged"],
-                rejected=dict(self.rejected),
-                examples=dict(self.examples),
-                reconnects=reconnects,
-                unacknowledged=len(self._entries),
-                next_sequence=self._next,
-            )
 
 
 if TYPE_CHECKING:  # grpc's classes are generic only in the grpc-stubs
@@ -352,7 +159,8 @@ class StreamClient:
     max_latency_seconds : float
         How long a revolution may wait for its batch to fill.
     max_buffer_revolutions : int
-        Unacknowledged revolutions kept; when full the source waits.
+        Unacknowledged revolutions kept in memory; when full the source waits.
+        Ignored when ``store`` is given.
     connect_timeout_seconds : float or None
         Longest outage (or first connection) before giving up; ``None``: never.
     handshake_timeout_seconds : float
@@ -361,6 +169,12 @@ class StreamClient:
         Batches are cut below this (the server's default limit is 4 MiB).
     backoff : Backoff
         Delays between reconnect attempts.
+    security : ChannelSecurity or None
+        TLS and token (``gearwatch.agent.credentials``); None streams in plaintext.
+    store : RecordStore or None
+        Where unacknowledged revolutions are kept: a
+        `gearwatch.agent.disk_buffer.DiskBuffer` survives a crash (the caller
+        opens and closes it); None keeps ``max_buffer_revolutions`` in memory.
     """
 
     def __init__(
@@ -376,6 +190,8 @@ class StreamClient:
         handshake_timeout_seconds: float = 10.0,
         max_message_bytes: int = 4 * 1024 * 1024,
         backoff: Backoff | None = None,
+        security: ChannelSecurity | None = None,
+        store: RecordStore | None = None,
     ) -> None:
         if batch_revolutions < 1 or max_buffer_revolutions < batch_revolutions:
             raise ValueError("need 1 <= batch_revolutions <= max_buffer_revolutions")
@@ -384,12 +200,14 @@ class StreamClient:
         self.agent_id = agent_id
         self._batch = batch_revolutions
         self._latency = max_latency_seconds
-        self._buffer = _Buffer(asset, max_buffer_revolutions)
+        memory = MemoryStore(max_buffer_revolutions) if store is None else store
+        self._buffer = SendBuffer(asset, memory, batch_revolutions)
         self._connect_timeout = connect_timeout_seconds
         self._handshake_timeout = handshake_timeout_seconds
         self._max_bytes = max_message_bytes
         self._limit = max_message_bytes  # lowered to the server's limit by the Welcome
         self._backoff = backoff or Backoff()
+        self._security = security
         self._stopping = threading.Event()
         self._aborting = threading.Event()
         self._source_error: BaseException | None = None
@@ -412,7 +230,19 @@ class StreamClient:
 
     def result(self) -> TransportResult:
         """The counts so far."""
-        return self._buffer.result(self._reconnects)
+        counts = self._buffer.result()
+        return TransportResult(
+            sent=counts.sent,
+            resent=counts.resent,
+            acknowledged=counts.acknowledged,
+            rejected=counts.rejected,
+            examples=counts.examples,
+            reconnects=self._reconnects,
+            unacknowledged=counts.unacknowledged,
+            next_sequence=counts.next_sequence,
+            dropped=counts.dropped,
+            damaged=counts.damaged,
+        )
 
     def run(self, blocks: Iterable[RevolutionBlock]) -> TransportResult:
         """Stream ``blocks`` and return once every revolution is acknowledged or rejected.
@@ -432,6 +262,7 @@ class StreamClient:
             self._connect_loop()
         finally:
             self._stopping.set()
+            self._buffer.seal()  # no append under way: the caller may close the store
         if self._source_error is not None:
             raise TransportError(f"source failed: {self._source_error}") from self._source_error
         return self.result()
@@ -442,10 +273,10 @@ class StreamClient:
                 raw = np.ascontiguousarray(block.samples, dtype="<f4")
                 stamps = np.rint(np.asarray(block.timestamps) * 1e9).astype(np.int64)
                 for row, stamp in zip(raw, stamps, strict=True):
-                    entry = _Entry(
-                        row.tobytes(), row.shape[0], int(stamp), block.speed_rpm, time.monotonic()
+                    record = encode_revolution(
+                        row.tobytes(), row.shape[0], int(stamp), block.speed_rpm
                     )
-                    if not self._buffer.put(entry, self._stopping):
+                    if not self._buffer.put(record, self._stopping):
                         return
                 if self._stopping.is_set():
                     return
@@ -498,7 +329,7 @@ class StreamClient:
         generation = self._buffer.open()
         welcomed = threading.Event()
         timed_out = threading.Event()
-        with grpc.insecure_channel(self.target, options=self._channel_options()) as channel:
+        with open_channel(self.target, self._security, self._channel_options()) as channel:
             stream: _Stream = channel.stream_stream(
                 _STREAM_PATH,
                 request_serializer=ingest_pb2.AgentMessage.SerializeToString,
@@ -568,5 +399,4 @@ class StreamClient:
             batch = self._buffer.take(generation, self._batch, self._latency, self._limit - 1024)
             if batch is None:
                 return
-            frames = [entry.to_proto(self.asset) for entry in batch]
-            yield ingest_pb2.AgentMessage(batch=ingest_pb2.FrameBatch(frames=frames))
+            yield ingest_pb2.AgentMessage(batch=batch)

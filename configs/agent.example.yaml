@@ -52,6 +52,33 @@ batch:
 buffer:
   max_revolutions: 4096
 
+# A live sensor cannot be paused: keep unacknowledged revolutions on disk instead,
+# so a crash, a reboot or a long outage loses nothing (docs/delivery.md). When the
+# disk buffer is full its oldest revolutions give way, counted by the server in
+# gearwatch_frames_dropped_total{reason="buffer_full"}. `type` defaults to disk
+# when a path is given.
+# buffer:
+#   type: disk
+#   path: /var/lib/gearwatch-agent/gearbox-1   # one folder per agent
+#   max_bytes: 268435456                       # 256 MiB, about 52,000 revolutions
+#   fsync: batch                               # always | batch | never
+
 # How long (seconds) the server may stay unreachable, at start or later, before the
 # agent gives up with exit status 3. null retries for ever.
 connect_timeout_seconds: 30
+
+# TLS to the server (example; absent: plaintext). `ca` is the CA the server's
+# certificate must chain to (absent: the system's roots; `tls: {}` for those
+# alone); `cert` and `key` are this agent's certificate for a server that
+# requires mutual TLS; `server_name` is the name to check the server's
+# certificate for, when `server` is an address it does not name. Relative
+# paths are relative to the working directory. See docs/security.md.
+# tls:
+#   ca: /etc/gearwatch/tls/ca.crt
+#   cert: /etc/gearwatch/tls/edge-01.crt
+#   key: /etc/gearwatch/tls/edge-01.key
+#   server_name: gearwatch.example.com
+
+# A bearer token (`gearwatch token --out FILE`), sent on every call. Needs tls:
+# a token must not cross the network in clear text. Keep the file mode 0600.
+# token_file: /etc/gearwatch/edge-01.token

@@ -28,6 +28,43 @@ grpc:
 # The Prometheus endpoint: /metrics, and a landing page at /.
 metrics:
   listen: "127.0.0.1:9109"
+  # HTTPS instead of HTTP (example; absent or null: plain HTTP). With
+  # client_ca, scrapers must present a certificate from that CA.
+  # tls:
+  #   cert: /etc/gearwatch/tls/server.crt
+  #   key: /etc/gearwatch/tls/server.key
+  #   client_ca: /etc/gearwatch/tls/ca.crt
+
+# Security of the gRPC port (example; see docs/security.md). Absent: plaintext
+# and no authentication, for a loopback or an otherwise closed network.
+# Relative paths are relative to the folder of this file.
+#
+# tls: the server's certificate and key. With client_ca, every client must
+# present a certificate signed by that CA (mutual TLS); it is refused in the
+# handshake otherwise.
+# tls:
+#   cert: /etc/gearwatch/tls/server.crt
+#   key: /etc/gearwatch/tls/server.key
+#   client_ca: /etc/gearwatch/tls/ca.crt
+#
+# auth: who may do what (needs tls). An identity is proved by a bearer token
+# (`gearwatch token`; the server keeps only its SHA-256) or by a client
+# certificate whose subject CN or a SAN is the identity (needs tls.client_ca).
+# `assets` lists the asset ids (or * and ? patterns, quoted) it may stream:
+# PERMISSION_DENIED for any other. `admin: true` allows `gearwatch status`
+# and `gearwatch relearn`. No or a wrong token, or a certificate of no listed
+# identity: UNAUTHENTICATED.
+# auth:
+#   tokens:
+#     - identity: edge-01
+#       token_sha256: "<64 hex digits printed by gearwatch token>"
+#       assets: [gearbox-01]
+#     - identity: ops
+#       token_file: /etc/gearwatch/tokens/ops.token   # hashed when read
+#       admin: true
+#   certificates:
+#     - identity: edge-02
+#       assets: [gearbox-02, "line-2-*"]
 
 # The state store: each asset's learned baselines and last committed
 # sequence number, so a restart resumes monitoring without re-learning.
@@ -57,6 +94,34 @@ default_pipeline:
     - optimal_filter
     - kurtosis
     - cepstrum
+  # Sensor-fault checks, run on every revolution before the detectors. A
+  # revolution they flag (clipped, a flat line, a missed encoder pulse) is
+  # neither learned nor scored, so it cannot shift a baseline or raise C_dd;
+  # it is counted in gearwatch_sensor_faults_total{asset,kind}. `false` turns
+  # the checks off. The reasons for each default are in
+  # gearwatch/server/sensor_faults.py.
+  sensor_faults:
+    # Clipped: this share of the samples (at least clip_min_samples) on the
+    # revolution's maximum or minimum, beyond the one sample each extreme has.
+    clip_fraction: 0.01
+    clip_min_samples: 3
+    # Flat line: a constant revolution, or a run of identical samples this
+    # long (share of the revolution, at least flat_min_run samples).
+    flat_run_fraction: 0.05
+    flat_min_run: 8
+    # "The same value": within this share of the revolution's range.
+    tolerance: 1.0e-6
+    # Revolutions spanning fewer converter steps are too coarse to tell a
+    # rail from a peak: only the constant-revolution check applies to them.
+    min_levels: 1024
+    # Missed (or extra) encoder pulse: a jump of the revolution's lag against
+    # the healthy synchronous average. It calibrates itself on the learning
+    # period and turns itself off (with a log line) when the lag is too noisy
+    # to see a one-sample jump.
+    missed_pulse: true
+    pulse_window: 3
+    pulse_max_noise: 0.1
+    pulse_min_calibration: 10
 
 # Assets with their own pipeline (example). An asset id is 1-128 letters,
 # digits and ._:- starting with a letter or digit; quote ids YAML would read

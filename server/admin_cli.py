@@ -3,19 +3,24 @@
 With the server running, both talk to its Admin service (``--server``, the
 default): a running server holds each asset's state in memory, so a re-learn
 must go through it. With the server stopped, ``--state PATH`` works on the
-state file directly.
+state file directly. ``status`` prints the same fields either way, per asset:
+the last committed sequence number, the revolutions applied over the asset's
+life, and each detector's phase, learning progress, S_d and C_dd
+(``--json`` for scripts; `gearwatch.server.status_view`).
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 from typing import Any
 
 import grpc
 
+from gearwatch.agent.credentials import add_security_arguments, open_channel, security_from_args
+from gearwatch.agent.yaml_file import ConfigError
+from gearwatch.server import status_view
 from gearwatch.server.store import SqliteStateStore, StoreError
 from gearwatch.v1 import ingest_pb2, ingest_pb2_grpc
 
@@ -42,6 +47,7 @@ def register(subparsers: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     _target(sp)
+    sp.add_argument("--json", action="store_true", help="print JSON instead of a table")
     sp.set_defaults(func=_status)
 
 
@@ -56,10 +62,16 @@ def _target(p: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--state", type=Path, metavar="PATH", help="the state file of a stopped server"
     )
+    add_security_arguments(p)
 
 
-def _stub(address: str) -> tuple[grpc.Channel, ingest_pb2_grpc.AdminStub]:
-    channel = grpc.insecure_channel(address)
+def _stub(args: argparse.Namespace) -> tuple[grpc.Channel, ingest_pb2_grpc.AdminStub]:
+    try:
+        security = security_from_args(args)
+    except ConfigError as exc:
+        print(f"gearwatch: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    channel = open_channel(args.server, security, [])
     return channel, ingest_pb2_grpc.AdminStub(channel)  # type: ignore[no-untyped-call]
 
 
@@ -84,7 +96,7 @@ def _relearn(args: argparse.Namespace) -> int:
             return 2
         print(f"{args.asset}: baseline forgotten; it learns anew when the server starts")
         return 0
-    channel, stub = _stub(args.server)
+    channel, stub = _stub(args)
     with channel:
         try:
             stub.Relearn(ingest_pb2.RelearnRequest(asset=args.asset), timeout=_DEADLINE)
@@ -94,67 +106,22 @@ def _relearn(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_rows(rows: list[tuple[str, str, str, str]]) -> None:
-    print(f"{'asset':<16} {'committed':>10} {'revolutions':>12}  detectors")
-    for asset, committed, revolutions, detectors in rows:
-        print(f"{asset:<16} {committed:>10} {revolutions:>12}  {detectors}")
-
-
 def _status(args: argparse.Namespace) -> int:
+    """Print the rows of `gearwatch.server.status_view`, from the state file or the server."""
     if args.state is not None:
         try:
             with SqliteStateStore(args.state) as store:
-                records = store.load_all()
+                rows = status_view.from_records(store.load_all().values())
         except StoreError as exc:
             print(f"gearwatch status: error: {exc}", file=sys.stderr)
             return 2
-        _print_rows(
-            [
-                (
-                    r.asset,
-                    "-" if r.last_sequence is None else str(r.last_sequence),
-                    str(r.revolutions),
-                    _stored_detectors(r.pipeline_state),
-                )
-                for r in records.values()
-            ]
-        )
-        return 0
-    channel, stub = _stub(args.server)
-    with channel:
-        try:
-            reply = stub.Status(ingest_pb2.StatusRequest(), timeout=_DEADLINE)
-        except grpc.RpcError as exc:
-            return _rpc_error("status", args.server, exc)
-    _print_rows(
-        [
-            (
-                a.asset,
-                str(a.committed_sequence) if a.has_committed else "-",
-                str(a.revolutions),
-                ", ".join(
-                    _detector_text(d.name, d.phase, d.learning_progress, d.threshold, d.cdd)
-                    for d in a.detectors
-                ),
-            )
-            for a in reply.assets
-        ]
-    )
+    else:
+        channel, stub = _stub(args)
+        with channel:
+            try:
+                reply = stub.Status(ingest_pb2.StatusRequest(), timeout=_DEADLINE)
+            except grpc.RpcError as exc:
+                return _rpc_error("status", args.server, exc)
+        rows = status_view.from_reply(reply)
+    (status_view.print_json if args.json else status_view.print_table)(rows, sys.stdout)
     return 0
-
-
-def _detector_text(name: str, phase: str, progress: float, threshold: float, cdd: int) -> str:
-    if phase == "learning":
-        return f"{name} learning {100 * progress:.0f} %"
-    s_d = f"{threshold:.4g}" if math.isfinite(threshold) else "?"
-    return f"{name} S_d={s_d} C_dd={cdd}"
-
-
-def _stored_detectors(state: dict[str, Any] | None) -> str:
-    if not state:
-        return "(no baseline: learns anew)"
-    parts = []
-    for name, entry in state.get("detectors", {}).items():
-        phase = entry.get("state", {}).get("phase", "?")
-        parts.append(f"{name} {phase} ({entry.get('learned', 0)} learned)")
-    return ", ".join(parts)

@@ -17,6 +17,7 @@ import grpc
 from grpc_health.v1 import health
 from prometheus_client import CollectorRegistry
 
+from gearwatch.server.auth import AuthInterceptor
 from gearwatch.server.config import ServerConfig, split_host_port
 from gearwatch.server.grpc_service import build_grpc_server, shutdown
 from gearwatch.server.ingest import Ingest
@@ -24,6 +25,7 @@ from gearwatch.server.metrics import ServerMetrics
 from gearwatch.server.metrics_http import MetricsHttpServer, start_metrics_http
 from gearwatch.server.plugin_host import PluginHost
 from gearwatch.server.store import SqliteStateStore
+from gearwatch.server.tls import grpc_server_credentials, https_context
 
 __all__ = ["ServerApp", "serve_until_signalled"]
 
@@ -67,11 +69,15 @@ class ServerApp:
         self._store = SqliteStateStore(self.config.state.path)
         try:
             metrics = ServerMetrics(self._registry)
+            https = self.config.metrics.tls
             self._http, self.metrics_port = start_metrics_http(
-                self.config.metrics.listen, metrics.registry, version=metrics.version
+                self.config.metrics.listen,
+                metrics.registry,
+                version=metrics.version,
+                tls=None if https is None else https_context(https),
             )
             self.ingest = Ingest(self.config, self._store, metrics, self._host or PluginHost())
-            grpc_config = self.config.grpc
+            grpc_config, tls, auth = self.config.grpc, self.config.tls, self.config.auth
             self._grpc, self._health, self.grpc_port = build_grpc_server(
                 self.ingest,
                 self.ingest,
@@ -79,6 +85,8 @@ class ServerApp:
                 max_workers=grpc_config.max_workers,
                 max_streams=grpc_config.max_streams,
                 max_message_bytes=grpc_config.max_message_bytes,
+                credentials=None if tls is None else grpc_server_credentials(tls),
+                interceptors=() if auth is None else (AuthInterceptor(auth),),
             )
             self._grpc.start()
         except BaseException:
@@ -125,9 +133,10 @@ def serve_until_signalled(app: ServerApp, *, grace: float = 10.0) -> None:
     try:
         app.start()
         metrics_host, _ = split_host_port(app.config.metrics.listen)
+        scheme = "http" if app.config.metrics.tls is None else "https"
         print(
             f"gearwatch server: gRPC {app.config.grpc.listen} (port {app.grpc_port}), "
-            f"metrics http://{metrics_host}:{app.metrics_port}/metrics, "
+            f"metrics {scheme}://{metrics_host}:{app.metrics_port}/metrics, "
             f"state {app.config.state.path}",
             flush=True,
         )

@@ -28,6 +28,12 @@ from gearwatch.server.pipeline_config import (
     PipelineConfig,
     parse_pipeline,
 )
+from gearwatch.server.security_config import (
+    AuthConfig,
+    TlsFiles,
+    parse_grpc_security,
+    parse_tls_files,
+)
 
 __all__ = [
     "DEFAULT_GRPC_LISTEN",
@@ -82,9 +88,10 @@ class GrpcConfig:
 
 @dataclass(frozen=True)
 class MetricsConfig:
-    """The Prometheus endpoint (``/metrics``, landing page at ``/``)."""
+    """The Prometheus endpoint (``/metrics``, landing page at ``/``); HTTPS with ``tls``."""
 
     listen: str = DEFAULT_METRICS_LISTEN
+    tls: TlsFiles | None = None
 
 
 @dataclass(frozen=True)
@@ -111,6 +118,8 @@ class ServerConfig:
         The assets listed in the file, each with its pipeline.
     source : Path or None
         The file read, if any (for messages).
+    tls, auth : TlsFiles, AuthConfig or None
+        The gRPC port's TLS and its identities (``gearwatch.server.security_config``).
     """
 
     grpc: GrpcConfig = GrpcConfig()
@@ -120,6 +129,8 @@ class ServerConfig:
     unknown_assets: UnknownAssets = UnknownAssets.ACCEPT
     assets: Mapping[str, PipelineConfig] = field(default_factory=lambda: MappingProxyType({}))
     source: Path | None = None
+    tls: TlsFiles | None = None
+    auth: AuthConfig | None = None
 
     def pipeline_for(self, asset: str) -> PipelineConfig | None:
         """The pipeline ``asset`` runs, or None if the server refuses it."""
@@ -198,9 +209,12 @@ def _section(data: Any, where: str, keys: set[str]) -> Mapping[str, Any]:
 
 
 def _path(value: Any, where: str, base: Path) -> Path:
-    if not isinstance(value, str | Path) or not str(value):
+    if not isinstance(value, str | Path) or not str(value) or "\0" in str(value):
         raise ConfigError(f"{where}: expected a file path, got {value!r}")
-    path = Path(value).expanduser()
+    try:
+        path = Path(value).expanduser()
+    except RuntimeError as exc:  # "~name" of a user this system does not know
+        raise ConfigError(f"{where}: cannot expand {value!r}: {exc}") from None
     return path if path.is_absolute() else base / path
 
 
@@ -225,10 +239,11 @@ def _grpc(data: Any, where: str) -> GrpcConfig:
     )
 
 
-def _metrics(data: Any, where: str) -> MetricsConfig:
-    section = _section(data, where, {"listen"})
+def _metrics(data: Any, where: str, base: Path) -> MetricsConfig:
+    section = _section(data, where, {"listen", "tls"})
     return MetricsConfig(
-        listen=_listen(section.get("listen", DEFAULT_METRICS_LISTEN), f"{where}.listen")
+        listen=_listen(section.get("listen", DEFAULT_METRICS_LISTEN), f"{where}.listen"),
+        tls=parse_tls_files(section.get("tls"), f"{where}.tls", base),
     )
 
 
@@ -263,21 +278,33 @@ def _assets(data: Any, where: str, default: PipelineConfig) -> Mapping[str, Pipe
     return MappingProxyType(assets)
 
 
-_TOP_KEYS = {"grpc", "metrics", "state", "default_pipeline", "unknown_assets", "assets"}
+_TOP_KEYS = {
+    "grpc",
+    "metrics",
+    "state",
+    "default_pipeline",
+    "unknown_assets",
+    "assets",
+    "tls",
+    "auth",
+}
 
 
 def _parse(data: Any, source: str, base: Path) -> ServerConfig:
     top = _section(data, f"{source}: (top level)", _TOP_KEYS)
     default = parse_pipeline(top.get("default_pipeline"), f"{source}: default_pipeline")
+    tls, auth = parse_grpc_security(top.get("tls"), top.get("auth"), source, base)
     return ServerConfig(
         grpc=_grpc(top.get("grpc"), f"{source}: grpc"),
-        metrics=_metrics(top.get("metrics"), f"{source}: metrics"),
+        metrics=_metrics(top.get("metrics"), f"{source}: metrics", base),
         state=_state(top.get("state"), f"{source}: state", base),
         default_pipeline=default,
         unknown_assets=_unknown_assets(
             top.get("unknown_assets", UnknownAssets.ACCEPT.value), f"{source}: unknown_assets"
         ),
         assets=_assets(top.get("assets"), f"{source}: assets", default),
+        tls=tls,
+        auth=auth,
     )
 
 
@@ -292,7 +319,7 @@ def _apply_overrides(config: ServerConfig, overrides: Mapping[str, Any]) -> Serv
         config = replace(config, grpc=replace(config.grpc, listen=listen))
     if overrides.get("metrics_listen") is not None:
         listen = _listen(overrides["metrics_listen"], "command line: --metrics-listen")
-        config = replace(config, metrics=MetricsConfig(listen))
+        config = replace(config, metrics=replace(config.metrics, listen=listen))
     if overrides.get("state") is not None:
         path = _path(overrides["state"], "command line: --state", Path.cwd())
         config = replace(config, state=StateConfig(path))

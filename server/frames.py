@@ -2,7 +2,9 @@
 
 Every frame is checked before it can touch detector state: its byte count, its
 revolution length against the asset's established one, every sample finite,
-and its sequence number above the last one seen or committed. A frame that
+its sequence number above the last one seen or committed (and storable), its
+timestamp neither before 2000 nor ahead of the server's clock by more than the
+agent-silent alert's window, and its speed, if given, positive. A frame that
 fails is turned into a `Rejection` with a `RejectReason` (the ``reason`` label
 of ``gearwatch_frames_rejected_total``); the stream goes on. What passes
 becomes a `ValidFrame` for the `FrameSink`, which runs the detectors and
@@ -12,11 +14,13 @@ Examples
 --------
 >>> import numpy as np
 >>> from gearwatch.v1 import ingest_pb2
->>> raw = np.zeros(4, dtype="<f4").tobytes()
->>> frame = ingest_pb2.Frame(asset="gb1", sequence=0, samples_per_rev=4, samples=raw)
+>>> raw = np.zeros(8, dtype="<f4").tobytes()
+>>> frame = ingest_pb2.Frame(
+...     asset="gb1", sequence=0, samples_per_rev=8, timestamp_unix_nano=17 * 10**17, samples=raw
+... )
 >>> decode_frame(frame, expected_samples_per_rev=None, last_sequence=None).samples.shape
-(4,)
->>> decode_frame(frame, expected_samples_per_rev=8, last_sequence=None).reason
+(8,)
+>>> decode_frame(frame, expected_samples_per_rev=16, last_sequence=None).reason
 <RejectReason.WRONG_LENGTH: 'wrong_length'>
 """
 
@@ -25,6 +29,7 @@ from __future__ import annotations
 import enum
 import math
 import re
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -36,7 +41,13 @@ from gearwatch.v1 import ingest_pb2
 
 __all__ = [
     "ASSET_METADATA_KEY",
+    "EARLIEST_TIMESTAMP_NS",
+    "MAX_CLOCK_AHEAD_SECONDS",
+    "MAX_HELLO_ASSETS",
     "MAX_SAMPLES_PER_REV",
+    "MAX_SEQUENCE",
+    "MAX_SPEED_RPM",
+    "MIN_SAMPLES_PER_REV",
     "PROTOCOL_VERSION",
     "FrameSink",
     "HelloInfo",
@@ -59,7 +70,29 @@ ASSET_METADATA_KEY = "gearwatch-asset"
 MAX_SAMPLES_PER_REV = 1 << 20
 """The longest revolution accepted (4 MiB of float32): anything longer is a corrupt header."""
 
-_ASSET_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$")
+MIN_SAMPLES_PER_REV = 8
+"""The shortest revolution accepted, as the agent's framing (fewer cannot hold a gear mesh)."""
+
+MAX_SEQUENCE = 2**63 - 1
+"""The largest sequence number: the state store keeps it in a signed 64-bit SQLite integer."""
+
+EARLIEST_TIMESTAMP_NS = 946_684_800 * 10**9
+"""2000-01-01T00:00:00Z: an earlier revolution end is an unset clock or a wrong unit."""
+
+MAX_CLOCK_AHEAD_SECONDS = 300.0
+"""How far ahead of the server's clock a revolution may end: the agent-silent alert's window.
+
+A timestamp further ahead would hold ``gearwatch_last_revolution_timestamp_seconds``
+in the future and hide the asset's silence from that alert for as long.
+"""
+
+MAX_SPEED_RPM = 1e6
+"""The fastest shaft accepted: above it the value is a wrong unit or garbage."""
+
+MAX_HELLO_ASSETS = 1024
+"""Assets one stream may name: one agent per gearbox, or a plant's gateway, never more."""
+
+_ASSET_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._:-]{0,127}")
 
 
 class RejectReason(enum.StrEnum):
@@ -75,6 +108,9 @@ class RejectReason(enum.StrEnum):
     SEQUENCE_BACKWARDS = "sequence_backwards"
     UNKNOWN_ASSET = "unknown_asset"
     ASSET_NOT_IN_HELLO = "asset_not_in_hello"
+    BAD_TIMESTAMP = "bad_timestamp"
+    BAD_SPEED = "bad_speed"
+    SEQUENCE_OUT_OF_RANGE = "sequence_out_of_range"
 
 
 @dataclass(frozen=True)
@@ -171,6 +207,15 @@ class FrameSink(Protocol):
         """Count ``rejection`` (``gearwatch_frames_rejected_total{asset,reason}``)."""
         ...
 
+    def report_gap(self, asset: str, first: int, last: int, reason: str) -> int:
+        """Count the numbers ``first..last`` an agent lost, commit ``last``, return the position.
+
+        Only numbers above the committed position count
+        (``gearwatch_frames_dropped_total{asset,reason}``), so a resent gap
+        counts nothing (`gearwatch.server.gaps`).
+        """
+        ...
+
     def agent_connected(self, delta: int) -> None:
         """Add ``delta`` (+1 on stream open, -1 on close) to the connected-agents gauge."""
         ...
@@ -181,10 +226,13 @@ def check_asset_id(asset: str) -> str:
 
     Asset ids become Prometheus label values and log fields, so they are
     bounded: 1 to 128 letters, digits and ``._:-``, starting alphanumeric.
+    The whole string must match (``re.match`` with ``$`` would let a trailing
+    newline through, into label values and log lines).
     """
-    if not _ASSET_ID.match(asset):
+    if not isinstance(asset, str) or not _ASSET_ID.fullmatch(asset):
+        shown = _excerpt(asset) if isinstance(asset, str) else repr(asset)
         raise ValueError(
-            f"asset id {asset!r} must be 1 to 128 letters, digits and '._:-', "
+            f"asset id {shown} must be 1 to 128 letters, digits and '._:-', "
             "starting with a letter or digit"
         )
     return asset
@@ -208,6 +256,8 @@ def parse_hello(message: ingest_pb2.AgentMessage, metadata_asset: str | None) ->
     assets = tuple(hello.assets)
     if not assets:
         raise ProtocolError("the Hello names no asset")
+    if len(assets) > MAX_HELLO_ASSETS:
+        raise ProtocolError(f"the Hello names {len(assets)} assets, more than {MAX_HELLO_ASSETS}")
     if len(set(assets)) != len(assets):
         raise ProtocolError("the Hello names an asset twice")
     for asset in assets:
@@ -220,11 +270,52 @@ def parse_hello(message: ingest_pb2.AgentMessage, metadata_asset: str | None) ->
             f"call metadata {ASSET_METADATA_KEY}={metadata_asset!r} is not the Hello's "
             f"first asset {assets[0]!r}"
         )
-    return HelloInfo(assets, hello.agent_id[:128], hello.protocol_version)
+    return HelloInfo(assets, _printable(hello.agent_id[:128]), hello.protocol_version)
+
+
+def _printable(text: str) -> str:
+    """``text`` with control and other unprintable characters as ``?`` (it goes to logs)."""
+    return "".join(c if c.isprintable() else "?" for c in text)
+
+
+def _excerpt(text: str) -> str:
+    """The start of untrusted ``text`` for a message, so a huge value cannot flood logs or acks."""
+    return repr(text) if len(text) <= 64 else f"{text[:64]!r}... ({len(text)} characters)"
+
+
+def _header_problem(frame: ingest_pb2.Frame, now: float) -> tuple[RejectReason, str] | None:
+    """The range checks of sequence, timestamp and speed, or None if they pass."""
+    if frame.sequence > MAX_SEQUENCE:
+        return (
+            RejectReason.SEQUENCE_OUT_OF_RANGE,
+            f"sequence {frame.sequence} is above {MAX_SEQUENCE}",
+        )
+    stamp = frame.timestamp_unix_nano
+    if stamp < EARLIEST_TIMESTAMP_NS:
+        return (
+            RejectReason.BAD_TIMESTAMP,
+            f"timestamp_unix_nano {stamp} is before 2000-01-01: is the agent's clock set?",
+        )
+    if stamp / 1e9 > now + MAX_CLOCK_AHEAD_SECONDS:
+        return (
+            RejectReason.BAD_TIMESTAMP,
+            f"timestamp_unix_nano {stamp} is {stamp / 1e9 - now:.0f} s ahead of the server's "
+            f"clock (at most {MAX_CLOCK_AHEAD_SECONDS:.0f} s): is the agent's clock right?",
+        )
+    if frame.HasField("speed_rpm") and not 0 < frame.speed_rpm <= MAX_SPEED_RPM:
+        return (
+            RejectReason.BAD_SPEED,
+            f"speed_rpm {frame.speed_rpm} is not above 0 and at most {MAX_SPEED_RPM:.0f}",
+        )
+    return None
 
 
 def decode_frame(
-    frame: ingest_pb2.Frame, *, expected_samples_per_rev: int | None, last_sequence: int | None
+    frame: ingest_pb2.Frame,
+    *,
+    expected_samples_per_rev: int | None,
+    last_sequence: int | None,
+    now: float | None = None,
 ) -> ValidFrame | Rejection:
     """Decode one frame, or say why it cannot be applied.
 
@@ -238,11 +329,15 @@ def decode_frame(
     last_sequence : int or None
         The highest sequence seen or committed for the asset; the frame must be
         above it. ``None`` if there is none.
+    now : float or None
+        The server's clock in Unix seconds, for the timestamp check; None reads it.
 
     Returns
     -------
     ValidFrame or Rejection
-        Checks run from the cheapest to the dearest, and the first failure wins.
+        Checks run from the cheapest to the dearest, and the first failure wins;
+        the range checks of sequence, timestamp and speed come last, so a frame
+        that an older server rejected keeps the reason it had.
     """
 
     def reject(reason: RejectReason, message: str) -> Rejection:
@@ -254,10 +349,10 @@ def decode_frame(
             RejectReason.SEQUENCE_BACKWARDS,
             f"sequence {frame.sequence} is not above {last_sequence}",
         )
-    if not 0 < spr <= MAX_SAMPLES_PER_REV:
+    if not MIN_SAMPLES_PER_REV <= spr <= MAX_SAMPLES_PER_REV:
         return reject(
             RejectReason.WRONG_LENGTH,
-            f"samples_per_rev {spr} is not in 1..{MAX_SAMPLES_PER_REV}",
+            f"samples_per_rev {spr} is not in {MIN_SAMPLES_PER_REV}..{MAX_SAMPLES_PER_REV}",
         )
     data = frame.samples
     nbytes = len(data)
@@ -283,6 +378,9 @@ def decode_frame(
         speed = frame.speed_rpm
         if not math.isfinite(speed):
             return reject(RejectReason.NON_FINITE, f"speed_rpm is {speed}")
+    problem = _header_problem(frame, time.time() if now is None else now)
+    if problem is not None:
+        return reject(*problem)
     samples = raw.astype(np.float64)
     samples.flags.writeable = False
     return ValidFrame(
@@ -335,10 +433,10 @@ class StreamValidator:
         asset = frame.asset
         if asset not in self._hello:
             return Rejection(
-                asset,
+                _printable(asset[:128]),  # no valid id is longer: bounded for the ack and logs
                 frame.sequence,
                 RejectReason.ASSET_NOT_IN_HELLO,
-                f"asset {asset!r} is not one of this stream's Hello assets",
+                f"asset {_excerpt(asset)} is not one of this stream's Hello assets",
             )
         if asset not in self._last:
             return Rejection(

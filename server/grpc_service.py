@@ -43,6 +43,7 @@ from gearwatch.server.frames import (
     check_asset_id,
     parse_hello,
 )
+from gearwatch.server.gaps import apply_gaps
 from gearwatch.v1 import ingest_pb2
 
 __all__ = [
@@ -55,8 +56,10 @@ __all__ = [
     "AssetStatusData",
     "DetectorStatusData",
     "IngestServicer",
+    "PermissionDeniedError",
     "ShuttingDownError",
     "TooManyStreamsError",
+    "UnauthenticatedError",
     "build_grpc_server",
     "server_options",
     "shutdown",
@@ -77,8 +80,11 @@ KEEPALIVE_OPTIONS: tuple[tuple[str, int], ...] = (
     ("grpc.keepalive_timeout_ms", 20_000),
     # Agents ping every 20 s (gearwatch.agent.transport.KEEPALIVE_OPTIONS) even when
     # no data flows; accepting pings 10 s apart leaves a factor of two before the
-    # server would answer them with GOAWAY (too_many_pings).
-    ("grpc.http2.min_recv_ping_interval_without_data_ms", 10_000),
+    # server would answer them with GOAWAY (too_many_pings). The key is gRPC's
+    # GRPC_ARG_HTTP2_MIN_RECV_PING_INTERVAL_WITHOUT_DATA_MS, whose string has no
+    # "recv" in it: a misspelt key is ignored silently and the 5-minute default
+    # cuts an idle agent off after three pings (tests/server/test_limits.py).
+    ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
     ("grpc.http2.max_ping_strikes", 2),
     ("grpc.keepalive_permit_without_calls", 1),
 )
@@ -98,6 +104,14 @@ class TooManyStreamsError(Exception):
 
 class AssetNotFoundError(LookupError):
     """An admin call names an asset the server does not know."""
+
+
+class UnauthenticatedError(Exception):
+    """The caller presented no credential the server accepts (``gearwatch.server.auth``)."""
+
+
+class PermissionDeniedError(Exception):
+    """The caller lacks the right: another asset, or admin (``gearwatch.server.auth``)."""
 
 
 @dataclass(frozen=True)
@@ -152,6 +166,10 @@ def status_for(exc: BaseException) -> tuple[grpc.StatusCode, str]:
         return grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc)
     if isinstance(exc, AssetNotFoundError):
         return grpc.StatusCode.NOT_FOUND, str(exc)
+    if isinstance(exc, UnauthenticatedError):
+        return grpc.StatusCode.UNAUTHENTICATED, str(exc)
+    if isinstance(exc, PermissionDeniedError):
+        return grpc.StatusCode.PERMISSION_DENIED, str(exc)
     return grpc.StatusCode.INTERNAL, "internal server error"
 
 
@@ -277,7 +295,8 @@ class IngestServicer:
         validator.begin_batch()
         groups: dict[str, list[ValidFrame]] = {}
         rejections: list[Rejection] = []
-        touched: dict[str, None] = {}
+        # Gaps lie below the batch's frames: they are committed first (gearwatch.server.gaps).
+        touched = dict.fromkeys(apply_gaps(batch.gaps, committed, self._sink, validator))
         for frame in batch.frames:
             result = validator.check(frame)
             if isinstance(result, Rejection):
@@ -407,6 +426,8 @@ def build_grpc_server(
     max_streams: int | None = None,
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
     extra_handlers: Iterable[grpc.GenericRpcHandler[Any, Any]] = (),
+    credentials: grpc.ServerCredentials | None = None,
+    interceptors: Sequence[grpc.ServerInterceptor[Any, Any]] = (),
 ) -> tuple[grpc.Server, HealthServicer, int]:
     """Build the gRPC server with Ingest, Admin and health, bound to ``listen`` but not started.
 
@@ -426,6 +447,10 @@ def build_grpc_server(
         Largest message in either direction.
     extra_handlers : iterable of grpc.GenericRpcHandler
         More services on the same port (reflection, a future auth service).
+    credentials : grpc.ServerCredentials or None
+        TLS (``gearwatch.server.tls``); None listens in plaintext.
+    interceptors : sequence of grpc.ServerInterceptor
+        Run before every handler (``gearwatch.server.auth.AuthInterceptor``).
 
     Returns
     -------
@@ -449,13 +474,17 @@ def build_grpc_server(
         futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="gearwatch-grpc"),
         handlers=[*_handlers(ingest, AdminServicer(admin)), *extra_handlers],
         options=server_options(max_message_bytes),
+        interceptors=list(interceptors),
     )
     checker = HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(checker, server)
     for service in _SERVICES:
         checker.set(service, health_pb2.HealthCheckResponse.SERVING)
     try:
-        port = server.add_insecure_port(listen)
+        if credentials is None:
+            port = server.add_insecure_port(listen)
+        else:
+            port = server.add_secure_port(listen, credentials)
     except RuntimeError as exc:
         raise OSError(f"cannot listen on {listen}: {exc}") from None
     if port == 0:

@@ -36,6 +36,8 @@ log = logging.getLogger(__name__)
 
 _SPR_KEY = "samples_per_rev"
 _LATEST_KEY = "latest"
+LEARN_KEY = "learn_revolutions"
+"""Key of the stored state holding the pipeline's learning length (read by ``status --state``)."""
 
 
 @dataclass
@@ -177,6 +179,7 @@ class Ingest:
             state[_SPR_KEY] = int(block.shape[1])
             state["last_timestamp"] = last.timestamp
             state[_LATEST_KEY] = latest
+            state[LEARN_KEY] = served.pipeline.config.learn_revolutions  # for status --state
             try:
                 self._store.commit(asset, last.sequence, state, served.pipeline.revolutions)
             except Exception:
@@ -190,6 +193,9 @@ class Ingest:
             self._metrics.board.record(
                 asset, scored, served.pipeline.slots, served.pipeline.revolutions, last.timestamp
             )
+            faults = served.pipeline.last_faults
+            if faults is not None and faults.faulty:
+                self._metrics.board.sensor_faults(asset, faults.counts())
         self._metrics.observe_latency(time.monotonic() - started)
         return last.sequence
 
@@ -210,6 +216,41 @@ class Ingest:
             rejection.reason.value,
             rejection.message,
         )
+
+    def report_gap(self, asset: str, first: int, last: int, reason: str) -> int:
+        """Count the numbers an agent lost and commit ``last`` as the asset's position.
+
+        Numbers at or below the committed position are not lost (the server
+        has them, or counted them when the gap came the first time); the rest
+        are counted in ``gearwatch_frames_dropped_total{asset,reason}`` once
+        the new position is committed, with the detector state unchanged.
+        """
+        served = self._asset(asset)
+        if served is None:
+            raise KeyError(f"asset {asset!r} is not served")
+        with served.lock:
+            committed = served.last_sequence
+            start = first if committed is None else max(first, committed + 1)
+            if start > last:
+                return -1 if committed is None else committed
+            state = served.pipeline.save_state()
+            state[_SPR_KEY] = served.samples_per_rev
+            state["last_timestamp"] = served.last_timestamp
+            state[_LATEST_KEY] = served.latest
+            state[LEARN_KEY] = served.pipeline.config.learn_revolutions
+            self._store.commit(asset, last, state, served.pipeline.revolutions)
+            served.last_sequence = last
+        self._metrics.board.drop(asset, reason, last - start + 1)
+        log.warning(
+            "asset %s: %d revolutions lost before reaching the server (%s): sequence numbers "
+            "%d to %d",
+            asset,
+            last - start + 1,
+            reason,
+            start,
+            last,
+        )
+        return last
 
     def agent_connected(self, delta: int) -> None:
         """Track connected agents for the ``gearwatch_connected_agents`` gauge."""

@@ -31,6 +31,7 @@ from prometheus_client.process_collector import ProcessCollector
 
 from gearwatch.plugins.detector import Phase
 from gearwatch.server.pipeline import DetectorSlot, Scored
+from gearwatch.server.sensor_faults import SensorFault
 
 __all__ = [
     "LATENCY_BUCKETS",
@@ -44,7 +45,7 @@ __all__ = [
 
 # The `_created` series prometheus_client adds to histograms and counters carry no
 # information a scrape needs and would be one more name for dashboards to ignore.
-disable_created_metrics()
+disable_created_metrics()  # type: ignore[no-untyped-call]
 
 RESIDUAL_VARIANCE_EXTRA = "residual_variance"
 """The `DetectorResults.extras` key exported as ``gearwatch_residual_variance``."""
@@ -104,6 +105,7 @@ class _AssetValues:
     detectors: dict[str, _DetectorValues] = field(default_factory=dict)
     rejected: dict[str, int] = field(default_factory=dict)
     dropped: dict[str, int] = field(default_factory=dict)
+    sensor_faults: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -248,6 +250,13 @@ class ResultsBoard:
             entry = self._assets.setdefault(asset, _AssetValues())
             entry.dropped[reason] = entry.dropped.get(reason, 0) + frames
 
+    def sensor_faults(self, asset: str, counts: Mapping[str, int]) -> None:
+        """Add one block's revolutions kept from the detectors, per fault kind."""
+        with self._lock:
+            faults = self._assets.setdefault(asset, _AssetValues()).sensor_faults
+            for kind, count in counts.items():
+                faults[kind] = faults.get(kind, 0) + count
+
     def remove_asset(self, asset: str) -> None:
         """Take ``asset`` off the board: its series disappear from the next scrape."""
         with self._lock:
@@ -269,6 +278,7 @@ class ResultsBoard:
                     detectors={d: _copy(v) for d, v in e.detectors.items()},
                     rejected=dict(e.rejected),
                     dropped=dict(e.dropped),
+                    sensor_faults=dict(e.sensor_faults),
                 )
                 for name, e in self._assets.items()
             }
@@ -346,6 +356,11 @@ class _Families:
             "Frames lost before reaching the server (agent buffer full, gap), by reason.",
             labels=["asset", "reason"],
         )
+        self.sensor_faults = CounterMetricFamily(
+            "gearwatch_sensor_faults_total",
+            "Revolutions kept from the detectors for a sensor fault since the server started.",
+            labels=["asset", "kind"],
+        )
 
     def add_asset(self, asset: str, values: _AssetValues) -> None:
         for reason, count in sorted(values.rejected.items()):
@@ -359,6 +374,9 @@ class _Families:
             self.last_timestamp.add_metric([asset], values.last_timestamp)
         for detector, d in values.detectors.items():
             self._add_detector([asset, detector], d)
+        for kind in SensorFault:  # every kind from the start, so rate() sees the first one
+            count = values.sensor_faults.get(kind.value, 0)
+            self.sensor_faults.add_metric([asset, kind.value], count)
 
     def _add_detector(self, labels: list[str], d: _DetectorValues) -> None:
         self.cdd.add_metric(labels, d.cdd)
@@ -385,6 +403,7 @@ class _Families:
             self.rejected,
             self.errors,
             self.dropped,
+            self.sensor_faults,
         ]
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import html
 import socket
+import ssl
 import threading
 from collections.abc import Callable, Iterable
 from socketserver import ThreadingMixIn
@@ -24,6 +25,7 @@ from prometheus_client import CollectorRegistry, make_wsgi_app
 
 from gearwatch.server.config import split_host_port
 from gearwatch.server.metrics import VERSION
+from gearwatch.server.tls import TlsServerMixin, with_tls
 
 __all__ = ["MetricsHttpServer", "start_metrics_http"]
 
@@ -100,7 +102,8 @@ class MetricsHttpServer:
     def url(self) -> str:
         """The base URL, e.g. ``http://127.0.0.1:9109/``."""
         host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"http://{host}:{self.port}/"
+        scheme = "https" if isinstance(self._server, TlsServerMixin) else "http"
+        return f"{scheme}://{host}:{self.port}/"
 
     def stop(self) -> None:
         """Stop serving, wait for the serving thread and close the socket; idempotent."""
@@ -111,7 +114,11 @@ class MetricsHttpServer:
 
 
 def start_metrics_http(
-    listen: str, registry: CollectorRegistry, *, version: str = VERSION
+    listen: str,
+    registry: CollectorRegistry,
+    *,
+    version: str = VERSION,
+    tls: ssl.SSLContext | None = None,
 ) -> tuple[MetricsHttpServer, int]:
     """Serve ``registry`` over HTTP on ``listen`` from a background thread.
 
@@ -123,6 +130,8 @@ def start_metrics_http(
         What ``/metrics`` exposes.
     version : str
         Shown on the landing page (default: the installed version).
+    tls : ssl.SSLContext or None
+        Serve HTTPS with it (``gearwatch.server.tls.https_context``); None: plain HTTP.
 
     Returns
     -------
@@ -140,6 +149,8 @@ def start_metrics_http(
     """
     host, port = split_host_port(listen)
     server_class = _IPv6WSGIServer if ":" in host else _ThreadingWSGIServer
+    if tls is not None:
+        server_class = with_tls(server_class, tls)
     app = _router(make_wsgi_app(registry), version)
     httpd = make_server(host, port, app, server_class=server_class, handler_class=_QuietHandler)
     thread = threading.Thread(

@@ -11,6 +11,7 @@ compute the same thing::
         plugin: optimal_filter
         params: {relative: true}
       - {plugin: cepstrum, params: {pinion_teeth: 20, wheel_teeth: 21}}
+    sensor_faults: {clip_fraction: 0.01}    # or false; see gearwatch.server.sensor_faults
 """
 
 from __future__ import annotations
@@ -21,6 +22,11 @@ from typing import Any
 
 from gearwatch.agent.yaml_file import ConfigError
 from gearwatch.plugins.registry import check_name
+from gearwatch.server.sensor_faults import (
+    DEFAULT_SENSOR_FAULTS,
+    SensorFaultConfig,
+    parse_sensor_faults,
+)
 
 __all__ = [
     "COMPARE_PIPELINE",
@@ -43,10 +49,15 @@ class DetectorSpec:
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """The detectors of one asset and the number of healthy revolutions they learn on."""
+    """The detectors of one asset, the healthy revolutions they learn on, the sensor checks.
+
+    ``sensor_faults`` None runs no sensor-fault check (every revolution reaches
+    the detectors).
+    """
 
     detectors: tuple[DetectorSpec, ...]
     learn_revolutions: int = 50
+    sensor_faults: SensorFaultConfig | None = DEFAULT_SENSOR_FAULTS
 
 
 DEFAULT_PIPELINE = PipelineConfig(
@@ -77,7 +88,7 @@ def _detector_spec(item: Any, where: str) -> DetectorSpec:
     unknown = set(item) - {"name", "plugin", "params"}
     if unknown:
         raise ConfigError(
-            f"{where}: unknown keys {sorted(unknown)} (expected name, plugin, params)"
+            f"{where}: unknown keys {sorted(unknown, key=str)} (expected name, plugin, params)"
         )
     plugin = item.get("plugin", item.get("name"))
     if plugin is None:
@@ -112,10 +123,11 @@ def parse_pipeline(
         return default
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
-    unknown = set(data) - {"detectors", "learn_revolutions"}
+    unknown = set(data) - {"detectors", "learn_revolutions", "sensor_faults"}
     if unknown:
         raise ConfigError(
-            f"{where}: unknown keys {sorted(unknown)} (expected detectors, learn_revolutions)"
+            f"{where}: unknown keys {sorted(unknown, key=str)} "
+            "(expected detectors, learn_revolutions, sensor_faults)"
         )
     learn = data.get("learn_revolutions", default.learn_revolutions)
     if isinstance(learn, bool) or not isinstance(learn, int) or learn < 1:
@@ -132,4 +144,10 @@ def parse_pipeline(
         duplicates = sorted({n for n in names if names.count(n) > 1})
         if duplicates:
             raise ConfigError(f"{where}.detectors: names used twice: {duplicates}")
-    return PipelineConfig(detectors=detectors, learn_revolutions=learn)
+    faults = default.sensor_faults
+    if "sensor_faults" in data:
+        try:
+            faults = parse_sensor_faults(data["sensor_faults"])
+        except ValueError as exc:
+            raise ConfigError(f"{where}.sensor_faults: {exc}") from None
+    return PipelineConfig(detectors=detectors, learn_revolutions=learn, sensor_faults=faults)

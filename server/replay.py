@@ -54,6 +54,8 @@ class FileReport:
     revolutions: int = 0
     dropped_samples: int = 0
     error: str | None = None
+    sensor_faults: int = 0
+    """Revolutions kept from the detectors for a sensor fault (they have no rows)."""
 
 
 @dataclass
@@ -64,6 +66,8 @@ class ReplaySummary:
     learn_revolutions: int = 0
     revolutions: int = 0
     detector_errors: dict[str, str] = field(default_factory=dict)
+    sensor_faults: dict[str, int] = field(default_factory=dict)
+    """Revolutions kept from the detectors, per `gearwatch.server.sensor_faults.SensorFault`."""
 
     @property
     def failed_files(self) -> list[FileReport]:
@@ -103,7 +107,7 @@ class _RowMaker:
         keyed: list[tuple[int, int, ReplayRow]] = []
         for order, s in enumerate(scored):
             for i, result in enumerate(s.results.rows()):
-                life = s.first + i
+                life = s.first + i if s.index is None else int(s.index[i])
                 origin = self._origin(life)
                 row = ReplayRow(
                     file=origin.file,
@@ -162,16 +166,29 @@ def replay(
         if report.revolutions:
             maker.add_file(asset.revolutions, report.file)
             yield from maker.rows(asset.process(revolutions.block))
+            _count_faults(asset, report, summary)
         if progress:
             progress(index, len(files), report)
     summary.revolutions = asset.revolutions
     summary.detector_errors = {s.name: s.last_error for s in asset.slots if s.last_error}
-    if asset.revolutions < pipeline.learn_revolutions:
+    faulty = sum(summary.sensor_faults.values())
+    if asset.revolutions - faulty < pipeline.learn_revolutions:
+        kept_out = f" ({faulty} kept out for sensor faults)" if faulty else ""
         raise ReplayError(
             f"the learning period is {pipeline.learn_revolutions} revolutions but the "
-            f"recordings hold only {asset.revolutions}: give more data or a smaller "
+            f"recordings hold only {asset.revolutions}{kept_out}: give more data or a smaller "
             "--learn-revolutions"
         )
+
+
+def _count_faults(asset: AssetPipeline, report: FileReport, summary: ReplaySummary) -> None:
+    """Add the last block's sensor faults to the file's report and the summary."""
+    faults = asset.last_faults
+    if faults is None or not faults.faulty:
+        return
+    report.sensor_faults += faults.faulty
+    for kind, count in faults.counts().items():
+        summary.sensor_faults[kind] = summary.sensor_faults.get(kind, 0) + count
 
 
 def finite_or_none(value: float) -> float | None:

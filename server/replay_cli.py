@@ -15,6 +15,7 @@ import argparse
 import sys
 from collections.abc import Iterator, Mapping
 from contextlib import ExitStack
+from dataclasses import replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -165,11 +166,11 @@ def _pipeline(
     if args.detector:
         known = {d.name: d for d in pipeline.detectors}
         specs = tuple(known.get(name, DetectorSpec(name, name)) for name in args.detector)
-        pipeline = PipelineConfig(detectors=specs, learn_revolutions=pipeline.learn_revolutions)
+        pipeline = replace(pipeline, detectors=specs)
     if args.learn_revolutions is not None:
         if args.learn_revolutions < 1:
             raise ConfigError("--learn-revolutions: expected a positive integer")
-        pipeline = PipelineConfig(pipeline.detectors, args.learn_revolutions)
+        pipeline = replace(pipeline, learn_revolutions=args.learn_revolutions)
     return pipeline
 
 
@@ -181,6 +182,8 @@ def _progress(quiet: bool) -> Any:
         if quiet:
             return
         dropped = f", {file.dropped_samples} samples dropped" if file.dropped_samples else ""
+        if file.sensor_faults:
+            dropped += f", {file.sensor_faults} kept out for sensor faults"
         print(
             f"[{index}/{total}] {file.file}: {file.revolutions} revolutions{dropped}",
             file=sys.stderr,

@@ -250,7 +250,8 @@ class SqliteStateStore:
             conn.execute(f"PRAGMA busy_timeout={_BUSY_TIMEOUT_MS}")
         except sqlite3.DatabaseError as exc:
             raise StoreError(
-                f"{self.path}: not a gearwatch state store: {exc} (the file was left untouched)"
+                f"{self.path}: damaged, or not a gearwatch state store: {exc}. The file was "
+                "left untouched: restore it from a backup, or point the state path at a new file"
             ) from exc
 
     @staticmethod

@@ -37,9 +37,17 @@ batch:
   revolutions: 16
   max_latency_seconds: 0.5
 
-# Revolutions kept until the server acknowledges them (a network outage).
+# Revolutions kept until the server acknowledges them (a network outage), on
+# disk so that a crash or a power cut loses nothing: the folder systemd gives
+# the instance (StateDirectory=gearwatch-agent/%i). When full (256 MiB, about
+# 50 minutes of outage at 1000 rpm) the oldest revolutions give way, counted by
+# the server in gearwatch_frames_dropped_total. fsync: batch forces the buffer
+# to disk before each batch leaves (docs/delivery.md).
 buffer:
-  max_revolutions: 4096
+  type: disk
+  path: /var/lib/gearwatch-agent/gearbox-01
+  max_bytes: 268435456
+  fsync: batch
 
 # Give up after this long without the server (seconds); null retries for ever,
 # which is what an edge agent under systemd should do.

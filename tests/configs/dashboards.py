@@ -86,6 +86,7 @@ _COUNTERS = (
     "gearwatch_frames_rejected_total",
     "gearwatch_detector_errors_total",
     "gearwatch_frames_dropped_total",
+    "gearwatch_sensor_faults_total",
 )
 _HISTOGRAMS = ("gearwatch_processing_latency_seconds",)
 

@@ -85,11 +85,16 @@ def test_server_writes_only_its_state_directory() -> None:
     assert config.state.path.parent == Path("/var/lib/gearwatch")
 
 
-def test_agent_writes_nothing() -> None:
-    # It buffers in memory: no writable path, not even the server's state directory.
+def test_agent_writes_only_its_disk_buffer() -> None:
+    # Its one writable path is its own buffer folder, not the server's state directory.
     unit = parse_unit(AGENT_UNIT)
-    for key in ("StateDirectory", "ReadWritePaths", "LogsDirectory", "CacheDirectory"):
+    assert value(unit, "Service", "StateDirectory") == "gearwatch-agent/%i"
+    assert value(unit, "Service", "ReadWritePaths").split() == ["/var/lib/gearwatch-agent/%i"]
+    for key in ("LogsDirectory", "CacheDirectory"):
         assert not values(unit, "Service", key), key
+    config = load_config(AGENT_EXAMPLE)
+    assert config.buffer.type == "disk"
+    assert config.buffer.path == Path("/var/lib/gearwatch-agent") / config.asset
 
 
 def test_server_unit_runs_the_server_with_its_config() -> None:

@@ -417,10 +417,7 @@ def test_keepalive_agrees_with_the_agent() -> None:
     server = dict(grpc_service.KEEPALIVE_OPTIONS)
     agent = dict(transport.KEEPALIVE_OPTIONS)
     # The server must accept the agent's pings, idle or not, or it sends GOAWAY.
-    assert (
-        server["grpc.http2.min_recv_ping_interval_without_data_ms"]
-        <= agent["grpc.keepalive_time_ms"]
-    )
+    assert server["grpc.http2.min_ping_interval_without_data_ms"] <= agent["grpc.keepalive_time_ms"]
     assert server["grpc.keepalive_permit_without_calls"] == 1
     assert transport.ASSET_METADATA_KEY == ASSET_METADATA_KEY
 

@@ -33,10 +33,32 @@ class Hello(_message.Message):
     def __init__(self, assets: _Optional[_Iterable[str]] = ..., agent_id: _Optional[str] = ..., protocol_version: _Optional[int] = ...) -> None: ...
 
 class FrameBatch(_message.Message):
-    __slots__ = ("frames",)
+    __slots__ = ("frames", "gaps")
     FRAMES_FIELD_NUMBER: _ClassVar[int]
+    GAPS_FIELD_NUMBER: _ClassVar[int]
     frames: _containers.RepeatedCompositeFieldContainer[Frame]
-    def __init__(self, frames: _Optional[_Iterable[_Union[Frame, _Mapping]]] = ...) -> None: ...
+    gaps: _containers.RepeatedCompositeFieldContainer[Gap]
+    def __init__(self, frames: _Optional[_Iterable[_Union[Frame, _Mapping]]] = ..., gaps: _Optional[_Iterable[_Union[Gap, _Mapping]]] = ...) -> None: ...
+
+class Gap(_message.Message):
+    __slots__ = ("asset", "first_sequence", "last_sequence", "reason")
+    class Reason(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        REASON_UNSPECIFIED: _ClassVar[Gap.Reason]
+        BUFFER_FULL: _ClassVar[Gap.Reason]
+        BUFFER_DAMAGED: _ClassVar[Gap.Reason]
+    REASON_UNSPECIFIED: Gap.Reason
+    BUFFER_FULL: Gap.Reason
+    BUFFER_DAMAGED: Gap.Reason
+    ASSET_FIELD_NUMBER: _ClassVar[int]
+    FIRST_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    LAST_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    asset: str
+    first_sequence: int
+    last_sequence: int
+    reason: Gap.Reason
+    def __init__(self, asset: _Optional[str] = ..., first_sequence: _Optional[int] = ..., last_sequence: _Optional[int] = ..., reason: _Optional[_Union[Gap.Reason, str]] = ...) -> None: ...
 
 class Frame(_message.Message):
     __slots__ = ("asset", "sequence", "samples_per_rev", "timestamp_unix_nano", "speed_rpm", "samples")
@@ -103,6 +125,9 @@ class Rejection(_message.Message):
         SEQUENCE_BACKWARDS: _ClassVar[Rejection.Reason]
         UNKNOWN_ASSET: _ClassVar[Rejection.Reason]
         ASSET_NOT_IN_HELLO: _ClassVar[Rejection.Reason]
+        BAD_TIMESTAMP: _ClassVar[Rejection.Reason]
+        BAD_SPEED: _ClassVar[Rejection.Reason]
+        SEQUENCE_OUT_OF_RANGE: _ClassVar[Rejection.Reason]
     REASON_UNSPECIFIED: Rejection.Reason
     WRONG_LENGTH: Rejection.Reason
     NON_FINITE: Rejection.Reason
@@ -110,6 +135,9 @@ class Rejection(_message.Message):
     SEQUENCE_BACKWARDS: Rejection.Reason
     UNKNOWN_ASSET: Rejection.Reason
     ASSET_NOT_IN_HELLO: Rejection.Reason
+    BAD_TIMESTAMP: Rejection.Reason
+    BAD_SPEED: Rejection.Reason
+    SEQUENCE_OUT_OF_RANGE: Rejection.Reason
     ASSET_FIELD_NUMBER: _ClassVar[int]
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]

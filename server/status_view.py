@@ -1,0 +1,149 @@
+"""What ``gearwatch status`` prints, from a running server's Admin service or a state file.
+
+Both sources become the same `AssetRow` list, so the two forms of the command
+print the same fields: per asset the last committed sequence number, the
+revolutions applied over its life (persisted with its state, not a process
+counter), and per detector its phase, learning progress, threshold S_d and
+last decision C_dd. ``--json`` prints the rows as JSON for scripts.
+
+Progress from a state file is the detector's learned count over the
+pipeline's ``learn_revolutions``, which the server stores with the state
+(older states lack it: their progress is unknown, shown as the count).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass
+from typing import Any, TextIO
+
+from gearwatch.server.ingest import LEARN_KEY
+from gearwatch.server.store import AssetRecord
+from gearwatch.v1 import ingest_pb2
+
+__all__ = ["AssetRow", "DetectorRow", "from_records", "from_reply", "print_json", "print_table"]
+
+
+@dataclass(frozen=True)
+class DetectorRow:
+    """One detector: ``learning_progress`` None if unknown; ``threshold`` None while unlearned."""
+
+    name: str
+    phase: str
+    learning_progress: float | None
+    learned: int | None
+    threshold: float | None
+    cdd: int | None
+
+
+@dataclass(frozen=True)
+class AssetRow:
+    """One asset of ``gearwatch status``.
+
+    ``committed_sequence`` is None if nothing is committed; ``detectors`` None
+    if the baseline was forgotten (``gearwatch relearn`` on a stopped server).
+    """
+
+    asset: str
+    committed_sequence: int | None
+    revolutions: int
+    detectors: tuple[DetectorRow, ...] | None
+
+
+def _finite(value: Any) -> float | None:
+    if value is None:
+        return None
+    number = float(value)
+    return number if math.isfinite(number) else None
+
+
+def from_reply(reply: ingest_pb2.StatusResponse) -> list[AssetRow]:
+    """Rows from the Admin Status reply of a running server."""
+    return [
+        AssetRow(
+            asset=a.asset,
+            committed_sequence=a.committed_sequence if a.has_committed else None,
+            revolutions=a.revolutions,
+            detectors=tuple(
+                DetectorRow(
+                    name=d.name,
+                    phase=d.phase,
+                    learning_progress=d.learning_progress,
+                    learned=None,
+                    threshold=_finite(d.threshold),
+                    cdd=d.cdd if d.phase != "learning" else None,
+                )
+                for d in a.detectors
+            ),
+        )
+        for a in reply.assets
+    ]
+
+
+def _stored_detector(
+    name: str, entry: Mapping[str, Any], learn: int | None, latest: Mapping[str, Any]
+) -> DetectorRow:
+    state = entry.get("state") or {}
+    phase = str(state.get("phase", "?"))
+    learned = int(entry.get("learned", 0))
+    if phase == "monitoring":
+        progress: float | None = 1.0
+    elif learn:
+        progress = min(learned / learn, 1.0)
+    else:
+        progress = None
+    last = latest.get(name) or {}
+    threshold = last.get("threshold")
+    if threshold is None and isinstance(state.get("threshold"), Mapping):
+        threshold = state["threshold"].get("threshold_")
+    cdd = last.get("cdd") if phase == "monitoring" else None
+    return DetectorRow(
+        name, phase, progress, learned, _finite(threshold), None if cdd is None else int(cdd)
+    )
+
+
+def from_records(records: Iterable[AssetRecord]) -> list[AssetRow]:
+    """Rows from the records of a state file (a stopped server)."""
+    rows = []
+    for record in records:
+        state = record.pipeline_state
+        detectors: tuple[DetectorRow, ...] | None = None
+        if state:
+            learn = state.get(LEARN_KEY)
+            latest = state.get("latest") or {}
+            detectors = tuple(
+                _stored_detector(name, entry, None if learn is None else int(learn), latest)
+                for name, entry in (state.get("detectors") or {}).items()
+            )
+        rows.append(AssetRow(record.asset, record.last_sequence, record.revolutions, detectors))
+    return sorted(rows, key=lambda r: r.asset)
+
+
+def _detector_text(d: DetectorRow) -> str:
+    if d.phase == "learning":
+        if d.learning_progress is None:
+            return f"{d.name} learning ({d.learned} learned)"
+        return f"{d.name} learning {100 * d.learning_progress:.0f} %"
+    s_d = "?" if d.threshold is None else f"{d.threshold:.4g}"
+    cdd = "?" if d.cdd is None else str(d.cdd)
+    return f"{d.name} S_d={s_d} C_dd={cdd} ({d.phase})"
+
+
+def print_table(rows: Iterable[AssetRow], out: TextIO) -> None:
+    """One line per asset: committed sequence, life revolutions, then each detector."""
+    print(f"{'asset':<16} {'committed':>10} {'revolutions':>12}  detectors", file=out)
+    for row in rows:
+        committed = "-" if row.committed_sequence is None else str(row.committed_sequence)
+        if row.detectors is None:
+            detectors = "(no baseline: learns anew)"
+        else:
+            detectors = ", ".join(_detector_text(d) for d in row.detectors)
+        print(f"{row.asset:<16} {committed:>10} {row.revolutions:>12}  {detectors}", file=out)
+
+
+def print_json(rows: Iterable[AssetRow], out: TextIO) -> None:
+    """The rows as a JSON list (null for unknown values), for scripts."""
+    json.dump([asdict(row) for row in rows], out, indent=2, allow_nan=False)
+    out.write("\n")
