@@ -39,6 +39,22 @@ def real_cepstrum(windows: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.fft.irfft(np.log(np.maximum(spectrum, floor)), n=windows.shape[1], axis=1)
 
 
+def _searched(quefrency: float, n: int) -> NDArray[np.int64]:
+    """The quefrencies searched for a peak: ``_SEARCH`` samples either side of the nominal one."""
+    centre = round(quefrency)
+    return np.arange(max(centre - _SEARCH, 1), min(centre + _SEARCH + 1, n // 2))
+
+
+def _cosine_basis(n: int, quefrencies: NDArray[np.int64]) -> NDArray[np.float64]:
+    """B with ``log|rfft(x)| @ B == irfft(log|rfft(x)|, n)[quefrencies]`` for real x of length n."""
+    k = np.arange(n // 2 + 1)[:, None]
+    weights = np.full((n // 2 + 1, 1), 2.0)
+    weights[0] = 1.0
+    if n % 2 == 0:
+        weights[-1] = 1.0
+    return np.asarray(weights * np.cos(2 * np.pi * k * quefrencies[None, :] / n) / n)
+
+
 class CepstrumDetector(DirectScoreDetector):
     """|pinion peak − wheel peak| of the synchronous cepstrum against S_d.
 
@@ -81,37 +97,61 @@ class CepstrumDetector(DirectScoreDetector):
         self.pinion_teeth = pinion_teeth
         self.wheel_teeth = wheel_teeth
         self.window_revolutions = window_revolutions
-        self._history: NDArray[np.float64] | None = None
+        self._history: NDArray[np.float32] | None = None
+        self._basis_cache: tuple[tuple[int, int], NDArray[np.float64], int] | None = None
 
     def _score(self, block: Block) -> Scores:
         rows, spr = block.shape
-        history = self._history if self._history is not None else np.zeros((0, spr))
-        stacked = np.concatenate([history, block])
+        # The window history is kept at the precision samples travel in (float32):
+        # half the memory and state, and the same numbers a restart restores.
+        incoming = block.astype(np.float32)
+        history = self._history if self._history is not None else np.zeros((0, spr), np.float32)
+        stacked = np.concatenate([history, incoming])
         w = self.window_revolutions
         scores = np.full(rows, np.nan)
         pinion = np.full(rows, np.nan)
         wheel = np.full(rows, np.nan)
         if stacked.shape[0] >= w:
-            flat = stacked.ravel()
-            windows = sliding_window_view(flat, w * spr)[::spr]
-            cepstra = real_cepstrum(windows)
+            windows = sliding_window_view(stacked.ravel(), w * spr)[::spr].astype(np.float64)
+            peaks = self._peaks(windows, spr)
             first = rows - windows.shape[0]
-            pinion[first:] = self._peak(cepstra, spr)
-            wheel[first:] = self._peak(cepstra, spr * self.wheel_teeth / self.pinion_teeth)
+            pinion[first:], wheel[first:] = peaks
             scores[first:] = np.abs(pinion[first:] - wheel[first:])
         self._history = stacked[-(w - 1) :].copy()
         return scores, {"pinion_peak": pinion, "wheel_peak": wheel}
 
-    @staticmethod
-    def _peak(cepstra: NDArray[np.float64], quefrency: float) -> NDArray[np.float64]:
-        centre = round(quefrency)
-        lo, hi = max(centre - _SEARCH, 1), min(centre + _SEARCH + 1, cepstra.shape[1] // 2)
-        return np.asarray(cepstra[:, lo:hi].max(axis=1), dtype=np.float64)
+    def _peaks(
+        self, windows: NDArray[np.float64], spr: int
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Pinion and wheel peak of each window's cepstrum, from the few quefrencies searched.
+
+        Only ~10 cepstral values are read, so instead of a whole inverse FFT the
+        log-spectrum is projected on their cosine basis (identical to `real_cepstrum`
+        at those quefrencies, 2-3 times cheaper).
+        """
+        n = windows.shape[1]
+        basis, split = self._basis(n, spr)
+        spectrum = np.abs(np.fft.rfft(windows, axis=1))
+        floor = 1e-12 * np.maximum(spectrum.max(axis=1, keepdims=True), 1e-300)
+        values = np.log(np.maximum(spectrum, floor)) @ basis
+        return values[:, :split].max(axis=1), values[:, split:].max(axis=1)
+
+    def _basis(self, n: int, spr: int) -> tuple[NDArray[np.float64], int]:
+        key = (n, spr)
+        if self._basis_cache is None or self._basis_cache[0] != key:
+            pinion = _searched(spr, n)
+            wheel = _searched(spr * self.wheel_teeth / self.pinion_teeth, n)
+            self._basis_cache = (
+                key,
+                _cosine_basis(n, np.concatenate([pinion, wheel])),
+                len(pinion),
+            )
+        return self._basis_cache[1], self._basis_cache[2]
 
     def _save_scorer(self) -> dict[str, Any]:
         if self._history is None:
             return {}
-        return {"history": encode_array(self._history, "float64")}
+        return {"history": encode_array(self._history, "float32")}
 
     def _restore_scorer(self, scorer: Mapping[str, Any]) -> None:
         if "history" not in scorer:
@@ -120,4 +160,4 @@ class CepstrumDetector(DirectScoreDetector):
         history = decode_array(scorer["history"])
         if history.ndim != 2 or history.shape[0] > self.window_revolutions - 1:
             raise StateError(f"cepstrum: window history has shape {history.shape}")
-        self._history = history
+        self._history = history.astype(np.float32)
