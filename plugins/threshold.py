@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -39,8 +39,14 @@ class Threshold:
             return (scores >= self.threshold_).astype(np.int8)
 
     def to_state(self) -> dict[str, Any]:
-        """Plain data for a detector's saved state."""
-        return asdict(self)
+        """Plain data for a detector's saved state (built directly: this runs every commit)."""
+        return {
+            "max_": self.max_,
+            "mean_": self.mean_,
+            "fm_": self.fm_,
+            "threshold_": self.threshold_,
+            "count_": self.count_,
+        }
 
     @classmethod
     def from_state(cls, state: Mapping[str, Any]) -> Threshold:
