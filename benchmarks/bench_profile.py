@@ -31,7 +31,7 @@ BUCKETS: dict[str, tuple[str, str]] = {
     "detector optimal_filter (score)": ("optimal_filter/detector.py", "_score"),
     "detector kurtosis (score)": ("kurtosis.py", "_score"),
     "detector cepstrum (score)": ("cepstrum.py", "_score"),
-    "detector base class (block checks, decisions)": ("plugins/base.py", "score"),
+    "detectors: every score() (the three above + base-class checks)": ("plugins/base.py", "score"),
     "pipeline: sensor-fault screen (before the detectors)": ("server/sensor_faults.py", "screen"),
     "pipeline: process (screen + all detectors)": ("server/pipeline.py", "process"),
     "detectors: save_state": ("server/pipeline.py", "save_state"),
