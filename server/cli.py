@@ -14,7 +14,15 @@ from collections.abc import Sequence
 
 from gearwatch.agent import cli as agent_cli
 from gearwatch.agent import simulate_cli
-from gearwatch.server import admin_cli, certs_cli, demo, plugins_cli, replay_cli, server_cli
+from gearwatch.server import (
+    admin_cli,
+    certs_cli,
+    demo,
+    plugins_cli,
+    replay_cli,
+    server_cli,
+    soak_cli,
+)
 from gearwatch.server.evaluation import cli as evaluate_cli
 
 __all__ = ["build_parser", "main"]
@@ -29,6 +37,7 @@ _COMMANDS = (
     agent_cli,
     admin_cli,
     certs_cli,
+    soak_cli,
 )
 
 

@@ -35,6 +35,10 @@ groups:
       - record: asset_reason:gearwatch_frames_rejected:rate5m
         expr: rate(gearwatch_frames_rejected_total[5m])
 
+      # Revolutions kept from the detectors per second, per asset and kind of sensor fault.
+      - record: asset_kind:gearwatch_sensor_faults:rate5m
+        expr: rate(gearwatch_sensor_faults_total[5m])
+
       # A gear fault, debounced three ways so one stray revolution pages nobody:
       #   1. at least half of the last 10 minutes' revolutions were flagged
       #      (counters: every revolution counts, not only those a scrape saw;
@@ -140,6 +144,22 @@ groups:
             for more than 10 minutes ({{ $value | printf "%.3g" }} errors/s over the last 5 minutes);
             its C_dd is not updated for the revolutions it fails on.
           runbook: docs/deployment.md#gearwatchdetectorerrors
+
+      # The sensor-fault screen keeps clipped, flat or slipped revolutions from
+      # the detectors; a fault that saturates the sensor would otherwise go quiet.
+      - alert: GearwatchSensorFault
+        expr: asset_kind:gearwatch_sensor_faults:rate5m > 0
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "Sensor fault on {{ $labels.asset }}: {{ $labels.kind }}"
+          description: >-
+            The server at {{ $labels.instance }} keeps revolutions of asset {{ $labels.asset }}
+            from its detectors for {{ $labels.kind }} ({{ $value | printf "%.3g" }} revolutions/s
+            over 5 minutes, for more than 10 minutes). Check the sensor, its cable and
+            amplifier range (clipping, flat_line) or the encoder (missed_pulse).
+          runbook: docs/deployment.md#gearwatchsensorfault
 
       - alert: GearwatchServerDown
         expr: up{job="gearwatch"} == 0

@@ -188,6 +188,11 @@ MUTATIONS: dict[str, tuple[str, Callable[[dict[str, Any]], None], str]] = {
         _without_for,
         "a server that cannot be scraped for 2 minutes fires",
     ),
+    "GearwatchSensorFault without for": (
+        "GearwatchSensorFault",
+        _without_for,
+        "a sensor fault that persists fires",
+    ),
 }
 
 
@@ -247,6 +252,7 @@ def test_the_expected_alerts_exist_and_are_debounced() -> None:
         "GearwatchAssetStuckLearning",
         "GearwatchDetectorErrors",
         "GearwatchServerDown",
+        "GearwatchSensorFault",
     }
     assert expected <= {rule["alert"] for rule in alerts(rules)}
     for rule in alerts(rules):

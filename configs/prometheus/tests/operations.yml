@@ -127,3 +127,30 @@ tests:
       - eval_time: 8m
         alertname: GearwatchServerDown
         exp_alerts: []
+
+  - name: a sensor fault that persists fires; a single clipped revolution does not
+    interval: 15s
+    input_series:
+      # gearbox-01 clips on every batch from 5m on.
+      - series: 'gearwatch_sensor_faults_total{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-01",kind="clipping"}'
+        values: '0x19 1+1x100'
+      # gearbox-02 clipped once, at 5m.
+      - series: 'gearwatch_sensor_faults_total{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-02",kind="clipping"}'
+        values: '0x19 1x100'
+    alert_rule_test:
+      - eval_time: 14m
+        alertname: GearwatchSensorFault
+        exp_alerts: []
+      - eval_time: 16m
+        alertname: GearwatchSensorFault
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              job: gearwatch
+              instance: 127.0.0.1:9109
+              asset: gearbox-01
+              kind: clipping
+            exp_annotations:
+              summary: "Sensor fault on gearbox-01: clipping"
+              description: "The server at 127.0.0.1:9109 keeps revolutions of asset gearbox-01 from its detectors for clipping (0.0667 revolutions/s over 5 minutes, for more than 10 minutes). Check the sensor, its cable and amplifier range (clipping, flat_line) or the encoder (missed_pulse)."
+              runbook: docs/deployment.md#gearwatchsensorfault
