@@ -206,6 +206,7 @@ class StreamClient:
         self._handshake_timeout = handshake_timeout_seconds
         self._max_bytes = max_message_bytes
         self._limit = max_message_bytes  # lowered to the server's limit by the Welcome
+        self._oversized: int | None = None  # bytes of a lone revolution over the limit
         self._backoff = backoff or Backoff()
         self._security = security
         self._stopping = threading.Event()
@@ -305,6 +306,13 @@ class StreamClient:
                     raise TransportError(
                         f"{self.target}: {code.name}: {err.details()}", code
                     ) from None
+                if code is grpc.StatusCode.RESOURCE_EXHAUSTED and self._oversized is not None:
+                    raise TransportError(
+                        f"{self.target}: one revolution is {self._oversized} bytes, over the "
+                        f"server's message limit of {self._limit} bytes: raise the server's "
+                        "grpc.max_message_bytes or lower samples_per_rev",
+                        code,
+                    ) from None
                 reason = f"{code.name}: {err.details()}"
             except _HandshakeTimeoutError:
                 reason = f"no Welcome within {self._handshake_timeout:g} s"
@@ -399,4 +407,10 @@ class StreamClient:
             batch = self._buffer.take(generation, self._batch, self._latency, self._limit - 1024)
             if batch is None:
                 return
-            yield ingest_pb2.AgentMessage(batch=batch)
+            message = ingest_pb2.AgentMessage(batch=batch)
+            if len(batch.frames) == 1 and message.ByteSize() > self._limit:
+                # One revolution alone is over the server's limit: no batching or
+                # retry can ever deliver it (the server would answer
+                # RESOURCE_EXHAUSTED, which is otherwise retried for ever).
+                self._oversized = message.ByteSize()
+            yield message

@@ -185,12 +185,6 @@ def test_agent_channel_sets_both_limits_from_its_own_setting() -> None:
     assert server["grpc.max_receive_message_length"] == 654_321
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="transport.py: a revolution larger than the Welcome's limit is resent for ever "
-    "(RESOURCE_EXHAUSTED is retried and each Welcome resets the outage clock); it should be "
-    "fatal. Left to the transport's owner; remove this marker with the fix.",
-)
 def test_revolution_larger_than_the_server_limit_stops_the_agent(small: Served) -> None:
     client = transport.StreamClient(
         small.target,
