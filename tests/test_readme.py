@@ -7,11 +7,10 @@ A change to the plugin API that the guide does not follow fails here.
 
 from __future__ import annotations
 
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
+
+from tests.plugin_packages import gearwatch, install_privately, run_tests
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -35,40 +34,8 @@ def test_plugin_guide_builds_a_working_package(tmp_path: Path) -> None:
     (package / "src" / "gearwatch_peak" / "__init__.py").write_text(detector)
     (package / "tests" / "test_conformance.py").write_text(conformance)
     (package / "pyproject.toml").write_text(blocks["toml"][0])
-    site = tmp_path / "site"
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "install",
-            "--quiet",
-            "--no-deps",
-            "--no-build-isolation",
-            "--target",
-            str(site),
-            str(package),
-        ],
-        check=True,
-        capture_output=True,
-        timeout=300,
-    )
-    env = {**os.environ, "PYTHONPATH": str(site)}
-    kit = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(package / "tests")],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=120,
-        cwd=tmp_path,
-    )
+    env = install_privately(package, tmp_path / "site")
+    kit = run_tests(env, package / "tests", tmp_path)
     assert kit.returncode == 0, kit.stdout + kit.stderr
-    listing = subprocess.run(
-        [sys.executable, "-m", "gearwatch.server.cli", "plugins"],
-        check=True,
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=60,
-    ).stdout
+    listing = gearwatch(env, "plugins")
     assert re.search(r"^crest_factor\s+entry point gearwatch-peak==0\.1\.0\s", listing, re.M)

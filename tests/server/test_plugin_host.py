@@ -1,8 +1,5 @@
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 import types
 from pathlib import Path
 
@@ -11,6 +8,7 @@ import pytest
 from gearwatch.plugins import DetectorRegistry, hookimpl
 from gearwatch.plugins.kurtosis import KurtosisDetector
 from gearwatch.server.plugin_host import PluginError, PluginHost
+from tests.plugin_packages import gearwatch, install_privately, run_tests
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "plugins" / "examples" / "gearwatch-rms"
@@ -61,56 +59,13 @@ def test_invalid_detector_name_is_refused() -> None:
 
 def test_example_package_is_found_through_its_entry_point(tmp_path: Path) -> None:
     """Install the example plugin into a private folder; a fresh process finds it."""
-    target = tmp_path / "site"
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "install",
-            "--quiet",
-            "--no-deps",
-            "--no-build-isolation",
-            "--target",
-            str(target),
-            str(EXAMPLE),
-        ],
-        check=True,
-        capture_output=True,
-        timeout=300,
-    )
-    env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join([str(target), os.environ.get("PYTHONPATH", "")]),
-    }
-    listing = subprocess.run(
-        [sys.executable, "-m", "gearwatch.server.cli", "plugins"],
-        check=True,
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=60,
-    ).stdout
+    env = install_privately(EXAMPLE, tmp_path / "site")
+    listing = gearwatch(env, "plugins")
     line = next(line for line in listing.splitlines() if line.startswith("rms "))
     assert "entry point gearwatch-rms==0.1.0" in line
-    assert "built-in" in next(
-        line for line in listing.splitlines() if line.startswith("optimal_filter")
-    )
-    disabled = subprocess.run(
-        [sys.executable, "-m", "gearwatch.server.cli", "plugins"],
-        check=True,
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env={**env, "GEARWATCH_DISABLE_PLUGIN_AUTOLOAD": "1"},
-    ).stdout
+    builtin = next(line for line in listing.splitlines() if line.startswith("optimal_filter"))
+    assert "built-in" in builtin
+    disabled = gearwatch({**env, "GEARWATCH_DISABLE_PLUGIN_AUTOLOAD": "1"}, "plugins")
     assert "rms" not in disabled
-    kit = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(EXAMPLE / "tests")],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=120,
-        cwd=tmp_path,
-    )
+    kit = run_tests(env, EXAMPLE / "tests", tmp_path)
     assert kit.returncode == 0, kit.stdout + kit.stderr
