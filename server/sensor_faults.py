@@ -285,14 +285,23 @@ def static_faults(block: Block, config: SensorFaultConfig) -> NDArray[np.uint8]:
     high, low = block.max(axis=1), block.min(axis=1)
     span = high - low
     constant = span <= config.tolerance * np.maximum(np.abs(high), np.abs(low))
-    resolved = span >= config.min_levels * _resolution(block)
     band = (config.tolerance * span)[:, None]
     at_high = block >= high[:, None] - band
     at_low = block <= low[:, None] + band
     pinned = np.count_nonzero(at_high, axis=1) + np.count_nonzero(at_low, axis=1) - 2
     repeats = (block[:, 1:] == block[:, :-1]) & ~(at_high[:, 1:] | at_low[:, 1:])
-    flat = constant | (resolved & (_longest_run(repeats) + 1 >= config.flat_run(p)))
-    clipped = resolved & ~flat & (pinned >= config.clip_samples(p))
+    long_run = _longest_run(repeats) + 1 >= config.flat_run(p)
+    many_pinned = pinned >= config.clip_samples(p)
+    # The converter-step guard sorts each row: the costliest test, so only for the
+    # rows the cheap tests single out (it only ever clears a candidate).
+    candidates = (long_run | many_pinned) & ~constant
+    resolved = np.zeros(block.shape[0], dtype=bool)
+    if candidates.any():
+        resolved[candidates] = span[candidates] >= config.min_levels * _resolution(
+            block[candidates]
+        )
+    flat = constant | (resolved & long_run)
+    clipped = resolved & ~flat & many_pinned
     codes = np.zeros(block.shape[0], dtype=np.uint8)
     codes[clipped] = SensorFault.CLIPPING.code
     codes[flat] = SensorFault.FLAT_LINE.code
