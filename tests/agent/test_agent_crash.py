@@ -165,10 +165,16 @@ def test_kill_9_the_agent_and_corrupt_its_buffer(tmp_path: Path) -> None:
         reported = registry.get_sample_value(
             "gearwatch_frames_dropped_total", {"asset": "gb-crash", "reason": "buffer_damaged"}
         )
+        # On a fast machine the rounds can fill the bounded buffer: its oldest
+        # records are then dropped as a counted buffer_full gap, by design.
+        full = registry.get_sample_value(
+            "gearwatch_frames_dropped_total", {"asset": "gb-crash", "reason": "buffer_full"}
+        )
     next_number, held, _ = buffer_position(buffer, "gb-crash")
     with SqliteStateStore(state) as store:
         record = store.load("gb-crash")
     assert record is not None and held == 0
     assert record.last_sequence == next_number - 1
     assert (reported or 0) == expected_damaged  # damaged in place: reported, once each
-    assert record.revolutions + expected_damaged == next_number  # the rest applied once each
+    # the rest applied once each
+    assert record.revolutions + expected_damaged + int(full or 0) == next_number
