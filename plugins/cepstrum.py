@@ -14,6 +14,7 @@ history is part of the saved state.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -53,6 +54,22 @@ def _cosine_basis(n: int, quefrencies: NDArray[np.int64]) -> NDArray[np.float64]
     if n % 2 == 0:
         weights[-1] = 1.0
     return np.asarray(weights * np.cos(2 * np.pi * k * quefrencies[None, :] / n) / n)
+
+
+@functools.lru_cache(maxsize=16)
+def _basis(
+    n: int, spr: int, wheel_teeth: int, pinion_teeth: int
+) -> tuple[NDArray[np.float64], int]:
+    """The cosine basis of the pinion's and the wheel's searched quefrencies, and the split.
+
+    Shared by every detector of the same geometry (it is ~190 kB for a
+    4-revolution window of 1200 samples: per asset it would dominate memory).
+    """
+    pinion = _searched(spr, n)
+    wheel = _searched(spr * wheel_teeth / pinion_teeth, n)
+    basis = _cosine_basis(n, np.concatenate([pinion, wheel]))
+    basis.flags.writeable = False
+    return basis, len(pinion)
 
 
 class CepstrumDetector(DirectScoreDetector):
@@ -98,7 +115,6 @@ class CepstrumDetector(DirectScoreDetector):
         self.wheel_teeth = wheel_teeth
         self.window_revolutions = window_revolutions
         self._history: NDArray[np.float32] | None = None
-        self._basis_cache: tuple[tuple[int, int], NDArray[np.float64], int] | None = None
 
     def _score(self, block: Block) -> Scores:
         rows, spr = block.shape
@@ -130,23 +146,11 @@ class CepstrumDetector(DirectScoreDetector):
         at those quefrencies, 2-3 times cheaper).
         """
         n = windows.shape[1]
-        basis, split = self._basis(n, spr)
+        basis, split = _basis(n, spr, self.wheel_teeth, self.pinion_teeth)
         spectrum = np.abs(np.fft.rfft(windows, axis=1))
         floor = 1e-12 * np.maximum(spectrum.max(axis=1, keepdims=True), 1e-300)
         values = np.log(np.maximum(spectrum, floor)) @ basis
         return values[:, :split].max(axis=1), values[:, split:].max(axis=1)
-
-    def _basis(self, n: int, spr: int) -> tuple[NDArray[np.float64], int]:
-        key = (n, spr)
-        if self._basis_cache is None or self._basis_cache[0] != key:
-            pinion = _searched(spr, n)
-            wheel = _searched(spr * self.wheel_teeth / self.pinion_teeth, n)
-            self._basis_cache = (
-                key,
-                _cosine_basis(n, np.concatenate([pinion, wheel])),
-                len(pinion),
-            )
-        return self._basis_cache[1], self._basis_cache[2]
 
     def _save_scorer(self) -> dict[str, Any]:
         if self._history is None:
