@@ -176,7 +176,11 @@ class _Accumulator:
         noise = np.maximum(noise, _NOISE_FLOOR * max(float(noise.max()), 1e-300))
         power = template.real**2 + template.imag**2
         strong = power >= _STRONG_LINE**2 * float(power.max())
-        matched = np.where(strong, template / noise, 0.0) * _bin_weights(p)
+        # A degenerate learning period (a handful of near-identical revolutions)
+        # leaves no usable noise estimate: such bins contribute nothing.
+        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+            ratio = np.where(strong, template / noise, 0.0)
+        matched = np.where(np.isfinite(ratio), ratio, 0.0) * _bin_weights(p)
         return _round32(np.asarray(matched, dtype=np.complex128))
 
     def to_state(self) -> dict[str, Any]:

@@ -213,11 +213,13 @@ class IngestServicer:
     max_message_bytes : int
         The server's message limit, told to agents in the Welcome.
     max_concurrent_batches : int or None
-        Batches processed at the same time (default: the number of cores, at
-        least 2). Every stream holds a thread; with a thousand of them runnable
-        at once the interpreter spends its time handing the GIL around (the
-        server benchmark measured p99 latency 313 ms ungated, 73 ms gated at
-        1,000 assets). Waiting streams keep their place and their connection.
+        Batches processed at the same time (default: twice the number of
+        cores, at least 4). Every stream holds a thread; with a thousand of them
+        runnable at once the interpreter spends its time handing the GIL around
+        (the server benchmark measured p99 latency 313 ms ungated, 73 ms gated
+        at 1,000 assets). Waiting streams keep their place and their
+        connection. More than one slot per core keeps a slow detector on one
+        asset from holding up the others.
     """
 
     def __init__(
@@ -229,7 +231,7 @@ class IngestServicer:
         max_concurrent_batches: int | None = None,
     ) -> None:
         self._sink = sink
-        workers = max_concurrent_batches or max(2, os.cpu_count() or 1)
+        workers = max_concurrent_batches or max(4, 2 * (os.cpu_count() or 1))
         self._working = threading.BoundedSemaphore(workers)
         self._max_message_bytes = min(max_message_bytes, 2**32 - 1)  # a uint32 on the wire
         self._slots = threading.BoundedSemaphore(max_streams)

@@ -204,6 +204,7 @@ class Ingest:
         served.pipeline = fresh.pipeline
         served.last_sequence = fresh.last_sequence
         served.samples_per_rev = fresh.samples_per_rev
+        served.latest = fresh.latest
 
     def reject(self, rejection: Rejection) -> None:
         """Count a rejected frame (under its asset if served, else ``_unknown``)."""
