@@ -54,7 +54,11 @@ class GearboxModel:
     load_jitter: float = 0.02
     """Relative revolution-to-revolution fluctuation of the load (gears and impacts)."""
     drift_per_day: float = 0.001
-    """Relative gain change per day (+0.1 %/day: about 1 % over 12 days)."""
+    """Initial relative gain change per day (+0.1 %/day: about 0.8 % over 12 days)."""
+    drift_limit: float = 0.015
+    """The drift settles at this relative gain (the lubricant reaches its running
+    temperature): a demo left running for simulated months must not drift a
+    healthy gearbox past its threshold."""
     gain_step_day: float | None = None
     """Day a sensor is re-mounted with another sensitivity (None: never)."""
     gain_step: float = 1.0
@@ -89,7 +93,9 @@ class GearboxModel:
         step = (
             self.gain_step if self.gain_step_day is not None and day >= self.gain_step_day else 1.0
         )
-        return (1.0 + self.drift_per_day * (day - 1.0)) * step
+        elapsed = max(day - 1.0, 0.0)
+        drift = self.drift_limit * -math.expm1(-self.drift_per_day * elapsed / self.drift_limit)
+        return (1.0 + drift) * step
 
     def spall_amplitude(self, day: float) -> float:
         """Spall impact amplitude on ``day`` (0 before the onset)."""
