@@ -149,7 +149,8 @@ class FlakyLink:
         if self._done.is_set():
             return
         self._done.set()
-        self._wake_w.send(b"x")
+        with contextlib.suppress(OSError):  # the relay's thread may have closed it already
+            self._wake_w.send(b"x")
         self._thread.join(_SEND_TIMEOUT * 2)
 
     def __enter__(self) -> FlakyLink:
@@ -172,6 +173,9 @@ class FlakyLink:
                         self._run_pending()
                     elif sock in self._peers:
                         self._relay(sock)
+        except Exception:
+            log.exception("relay: stopped by an unexpected error")
+            raise
         finally:
             self._cut_all(count=False)
             for sock in (self._listener, self._wake_r, self._wake_w):
@@ -188,7 +192,7 @@ class FlakyLink:
     def _accept(self) -> None:
         try:
             agent, _ = self._listener.accept()
-        except BlockingIOError:
+        except OSError:  # nothing pending, or the client gave up before we accepted
             return
         if time.monotonic() < self._down_until:
             self._reset(agent)
