@@ -218,12 +218,14 @@ def test_revolution_larger_than_the_server_limit_stops_the_agent(small: Served) 
 def test_extra_stream_is_refused_at_once_while_health_and_admin_answer() -> None:
     served = serve(max_streams=2)
     holders = [Stream(served.target) for _ in range(2)]
-    extra = Stream(served.target)
+    extra: Stream | None = None
     try:
         for s in holders:
             s.hello()
             assert s.reply().WhichOneof("kind") == "welcome"
+        # Opened only once both slots are taken (streams opened together race for them).
         # The extra agent has sent nothing at all: it is refused before its Hello.
+        extra = Stream(served.target)
         error = extra.status()
         assert error.code() is grpc.StatusCode.RESOURCE_EXHAUSTED
         assert "limit of 2 streams" in str(error.details())
@@ -249,7 +251,7 @@ def test_extra_stream_is_refused_at_once_while_health_and_admin_answer() -> None
         else:
             pytest.fail("the freed stream slot was never given to another agent")
     finally:
-        for s in [*holders, extra]:
+        for s in [*holders, *([extra] if extra else [])]:
             s.close()
         served.server.stop(0).wait(TIMEOUT)
 
