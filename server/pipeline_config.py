@@ -31,11 +31,16 @@ from gearwatch.server.sensor_faults import (
 __all__ = [
     "COMPARE_PIPELINE",
     "DEFAULT_PIPELINE",
+    "PIPELINE_KEYS",
     "ConfigError",
     "DetectorSpec",
     "PipelineConfig",
     "parse_pipeline",
 ]
+
+
+PIPELINE_KEYS = frozenset({"detectors", "learn_revolutions", "sensor_faults"})
+"""The keys of a pipeline section (server assets, replay's ``--config``)."""
 
 
 @dataclass(frozen=True)
@@ -123,11 +128,11 @@ def parse_pipeline(
         return default
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
-    unknown = set(data) - {"detectors", "learn_revolutions", "sensor_faults"}
+    unknown = set(data) - PIPELINE_KEYS
     if unknown:
         raise ConfigError(
             f"{where}: unknown keys {sorted(unknown, key=str)} "
-            "(expected detectors, learn_revolutions, sensor_faults)"
+            f"(expected {', '.join(sorted(PIPELINE_KEYS))})"
         )
     learn = data.get("learn_revolutions", default.learn_revolutions)
     if isinstance(learn, bool) or not isinstance(learn, int) or learn < 1:

@@ -25,6 +25,7 @@ from gearwatch.server.compare import compare_rows, format_table
 from gearwatch.server.pipeline_config import (
     COMPARE_PIPELINE,
     DEFAULT_PIPELINE,
+    PIPELINE_KEYS,
     ConfigError,
     DetectorSpec,
     PipelineConfig,
@@ -133,11 +134,12 @@ def _config_file(path: Path | None) -> Mapping[str, Any]:
         return {}
     if not isinstance(data, Mapping):
         raise ConfigError(f"{path}: expected a mapping at the top level")
-    unknown = set(data) - {"framing", "learn_revolutions", "detectors"}
+    expected = PIPELINE_KEYS | {"framing"}
+    unknown = set(data) - expected
     if unknown:
         raise ConfigError(
-            f"{path}: unknown keys {sorted(unknown)} "
-            "(expected framing, learn_revolutions, detectors)"
+            f"{path}: unknown keys {sorted(unknown, key=str)} "
+            f"(expected {', '.join(sorted(expected))})"
         )
     return data
 
