@@ -24,15 +24,15 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19gearwatch/v1/ingest.proto\x12\x0cgearwatch.v1\"g\n\x0c\x41gentMessage\x12$\n\x05hello\x18\x01 \x01(\x0b\x32\x13.gearwatch.v1.HelloH\x00\x12)\n\x05\x62\x61tch\x18\x02 \x01(\x0b\x32\x18.gearwatch.v1.FrameBatchH\x00\x42\x06\n\x04kind\"C\n\x05Hello\x12\x0e\n\x06\x61ssets\x18\x01 \x03(\t\x12\x10\n\x08\x61gent_id\x18\x02 \x01(\t\x12\x18\n\x10protocol_version\x18\x03 \x01(\r\"R\n\nFrameBatch\x12#\n\x06\x66rames\x18\x01 \x03(\x0b\x32\x13.gearwatch.v1.Frame\x12\x1f\n\x04gaps\x18\x02 \x03(\x0b\x32\x11.gearwatch.v1.Gap\"\xb4\x01\n\x03Gap\x12\r\n\x05\x61sset\x18\x01 \x01(\t\x12\x16\n\x0e\x66irst_sequence\x18\x02 \x01(\x04\x12\x15\n\rlast_sequence\x18\x03 \x01(\x04\x12(\n\x06reason\x18\x04 \x01(\x0e\x32\x18.gearwatch.v1.Gap.Reason\"E\n\x06Reason\x12\x16\n\x12REASON_UNSPECIFIED\x10\x00\x12\x0f\n\x0b\x42UFFER_FULL\x10\x01\x12\x12\n\x0e\x42UFFER_DAMAGED\x10\x02\"\x95\x01\n\x05\x46rame\x12\r\n\x05\x61sset\x18\x01 \x01(\t\x12\x10\n\x08sequence\x18\x02 \x01(\x04\x12\x17\n\x0fsamples_per_rev\x18\x03 \x01(\r\x12\x1b\n\x13timestamp_unix_nano\x18\x04 \x01(\x03\x12\x16\n\tspeed_rpm\x18\x05 \x01(\x01H\x00\x88\x01\x01\x12\x0f\n\x07samples\x18\x06 \x01(\x0c\x42\x0c\n\n_speed_rpm\"c\n\rServerMessage\x12(\n\x07welcome\x18\x01 \x01(\x0b\x32\x15.gearwatch.v1.WelcomeH\x00\x12 \n\x03\x61\x63k\x18\x02 \x01(\x0b\x32\x11.gearwatch.v1.AckH\x00\x42\x06\n\x04kind\"Q\n\rAssetPosition\x12\r\n\x05\x61sset\x18\x01 \x01(\t\x12\x15\n\rhas_committed\x18\x02 \x01(\x08\x12\x1a\n\x12\x63ommitted_sequence\x18\x03 \x01(\x04\"\x86\x01\n\x07Welcome\x12.\n\tpositions\x18\x01 \x03(\x0b\x32\x1b.gearwatch.v1.AssetPosition\x12\x16\n\x0erefused_assets\x18\x02 \x03(\t\x12\x18\n\x10protocol_version\x18\x03 \x01(\r\x12\x19\n\x11max_message_bytes\x18\x04 \x01(\r\"b\n\x03\x41\x63k\x12.\n\tcommitted\x18\x01 \x03(\x0b\x32\x1b.gearwatch.v1.AssetPosition\x12+\n\nrejections\x18\x02 \x03(\x0b\x32\x17.gearwatch.v1.Rejection\"\xc6\x02\n\tRejection\x12\r\n\x05\x61sset\x18\x01 \x01(\t\x12\x10\n\x08sequence\x18\x02 \x01(\x04\x12.\n\x06reason\x18\x03 \x01(\x0e\x32\x1e.gearwatch.v1.Rejection.Reason\x12\x0f\n\x07message\x18\x04 \x01(\t\"\xd6\x01\n\x06Reason\x12\x16\n\x12REASON_UNSPECIFIED\x10\x00\x12\x10\n\x0cWRONG_LENGTH\x10\x01\x12\x0e\n\nNON_FINITE\x10\x02\x12\x12\n\x0e\x42\x41\x44_BYTE_COUNT\x10\x03\x12\x16\n\x12SEQUENCE_BACKWARDS\x10\x04\x12\x11\n\rUNKNOWN_ASSET\x10\x05\x12\x16\n\x12\x41SSET_NOT_IN_HELLO\x10\x06\x12\x11\n\rBAD_TIMESTAMP\x10\x07\x12\r\n\tBAD_SPEED\x10\x08\x12\x19\n\x15SEQUENCE_OUT_OF_RANGE\x10\t\"\x1f\n\x0eRelearnRequest\x12\r\n\x05\x61sset\x18\x01 \x01(\t\"\x11\n\x0fRelearnResponse\"\x0f\n\rStatusRequest\";\n\x0eStatusResponse\x12)\n\x06\x61ssets\x18\x01 \x03(\x0b\x32\x19.gearwatch.v1.AssetStatus\"\x95\x01\n\x0b\x41ssetStatus\x12\r\n\x05\x61sset\x18\x01 \x01(\t\x12\x15\n\rhas_committed\x18\x02 \x01(\x08\x12\x1a\n\x12\x63ommitted_sequence\x18\x03 \x01(\x04\x12\x13\n\x0brevolutions\x18\x04 \x01(\x04\x12/\n\tdetectors\x18\x05 \x03(\x0b\x32\x1c.gearwatch.v1.DetectorStatus\"h\n\x0e\x44\x65tectorStatus\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05phase\x18\x02 \x01(\t\x12\x19\n\x11learning_progress\x18\x03 \x01(\x01\x12\x11\n\tthreshold\x18\x04 \x01(\x01\x12\x0b\n\x03\x63\x64\x64\x18\x05 \x01(\r*K\n\x0fProtocolVersion\x12 \n\x1cPROTOCOL_VERSION_UNSPECIFIED\x10\x00\x12\x16\n\x12PROTOCOL_VERSION_1\x10\x01\x32O\n\x06Ingest\x12\x45\n\x06Stream\x12\x1a.gearwatch.v1.AgentMessage\x1a\x1b.gearwatch.v1.ServerMessage(\x01\x30\x01\x32\x94\x01\n\x05\x41\x64min\x12\x46\n\x07Relearn\x12\x1c.gearwatch.v1.RelearnRequest\x1a\x1d.gearwatch.v1.RelearnResponse\x12\x43\n\x06Status\x12\x1b.gearwatch.v1.StatusRequest\x1a\x1c.gearwatch.v1.StatusResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19gearwatch/v1/ingest.proto\x12\x0cgearwatch.v1\"g\n\x0c\x41gentMessage\x12$\n\x05hello\x18\x01 \x01(\x0b\x32\x13.gearwatch.v1.HelloH\x00\x12)\n\x05\x62\x61tch\x18\x02 \x01(\x0b\x32\x18.gearwatch.v1.FrameBatchH\x00\x42\x06\n\x04kind\"C\n\x05Hello\x12\x0e\n\x06\x61ssets\x18\x01 \x03(\t\x12\x10\n\x08\x61gent_id\x18\x02 \x01(\t\x12\x18\n\x10protocol_version\x18\x03 \x01(\r\"R\n\nFrameBatch\x12#\n\x06\x66rames\x18\x01 \x03(\x0b\x32\x13.gearwatch.v1.Frame\x12\x1f\n\x04gaps\x18\x02 \x03(\x0b\x32\x11.gearwatch.v1.Gap\"\xb4\x01\n\x03Gap\x12\r\n\x05\x61sset\x18\x01 \x01(\t\x12\x16\n\x0e\x66irst_sequence\x18\x02 \x01(\x04\x12\x15\n\rlast_sequence\x18\x03 \x01(\x04\x12(\n\x06reason\x18\x04 \x01(\x0e\x32\x18.gearwatch.v1.Gap.Reason\"E\n\x06Reason\x12\x16\n\x12REASON_UNSPECIFIED\x10\x00\x12\x0f\n\x0b\x42UFFER_FULL\x10\x01\x12\x12\n\x0e\x42UFFER_DAMAGED\x10\x02\"\xb1\x01\n\x05\x46rame\x12\r\n\x05\x61sset\x18\x01 \x01(\t\x12\x10\n\x08sequence\x18\x02 \x01(\x04\x12\x17\n\x0fsamples_per_rev\x18\x03 \x01(\r\x12\x1b\n\x13timestamp_unix_nano\x18\x04 \x01(\x03\x12\x16\n\tspeed_rpm\x18\x05 \x01(\x01H\x00\x88\x01\x01\x12\x0f\n\x07samples\x18\x06 \x01(\x0c\x12\x11\n\x04load\x18\x07 \x01(\x01H\x01\x88\x01\x01\x42\x0c\n\n_speed_rpmB\x07\n\x05_load\"c\n\rServerMessage\x12(\n\x07welcome\x18\x01 \x01(\x0b\x32\x15.gearwatch.v1.WelcomeH\x00\x12 \n\x03\x61\x63k\x18\x02 \x01(\x0b\x32\x11.gearwatch.v1.AckH\x00\x42\x06\n\x04kind\"Q\n\rAssetPosition\x12\r\n\x05\x61sset\x18\x01 \x01(\t\x12\x15\n\rhas_committed\x18\x02 \x01(\x08\x12\x1a\n\x12\x63ommitted_sequence\x18\x03 \x01(\x04\"\x86\x01\n\x07Welcome\x12.\n\tpositions\x18\x01 \x03(\x0b\x32\x1b.gearwatch.v1.AssetPosition\x12\x16\n\x0erefused_assets\x18\x02 \x03(\t\x12\x18\n\x10protocol_version\x18\x03 \x01(\r\x12\x19\n\x11max_message_bytes\x18\x04 \x01(\r\"b\n\x03\x41\x63k\x12.\n\tcommitted\x18\x01 \x03(\x0b\x32\x1b.gearwatch.v1.AssetPosition\x12+\n\nrejections\x18\x02 \x03(\x0b\x32\x17.gearwatch.v1.Rejection\"\xc6\x02\n\tRejection\x12\r\n\x05\x61sset\x18\x01 \x01(\t\x12\x10\n\x08sequence\x18\x02 \x01(\x04\x12.\n\x06reason\x18\x03 \x01(\x0e\x32\x1e.gearwatch.v1.Rejection.Reason\x12\x0f\n\x07message\x18\x04 \x01(\t\"\xd6\x01\n\x06Reason\x12\x16\n\x12REASON_UNSPECIFIED\x10\x00\x12\x10\n\x0cWRONG_LENGTH\x10\x01\x12\x0e\n\nNON_FINITE\x10\x02\x12\x12\n\x0e\x42\x41\x44_BYTE_COUNT\x10\x03\x12\x16\n\x12SEQUENCE_BACKWARDS\x10\x04\x12\x11\n\rUNKNOWN_ASSET\x10\x05\x12\x16\n\x12\x41SSET_NOT_IN_HELLO\x10\x06\x12\x11\n\rBAD_TIMESTAMP\x10\x07\x12\r\n\tBAD_SPEED\x10\x08\x12\x19\n\x15SEQUENCE_OUT_OF_RANGE\x10\t\"\x1f\n\x0eRelearnRequest\x12\r\n\x05\x61sset\x18\x01 \x01(\t\"\x11\n\x0fRelearnResponse\"8\n\x15ImportBaselineRequest\x12\r\n\x05\x61sset\x18\x01 \x01(\t\x12\x10\n\x08\x62\x61seline\x18\x02 \x01(\x0c\"+\n\x16ImportBaselineResponse\x12\x11\n\tdetectors\x18\x01 \x03(\t\" \n\x0f\x45videnceRequest\x12\r\n\x05\x61sset\x18\x01 \x01(\t\"#\n\x10\x45videnceResponse\x12\x0f\n\x07records\x18\x01 \x03(\x0c\"\x0f\n\rStatusRequest\";\n\x0eStatusResponse\x12)\n\x06\x61ssets\x18\x01 \x03(\x0b\x32\x19.gearwatch.v1.AssetStatus\"\x95\x01\n\x0b\x41ssetStatus\x12\r\n\x05\x61sset\x18\x01 \x01(\t\x12\x15\n\rhas_committed\x18\x02 \x01(\x08\x12\x1a\n\x12\x63ommitted_sequence\x18\x03 \x01(\x04\x12\x13\n\x0brevolutions\x18\x04 \x01(\x04\x12/\n\tdetectors\x18\x05 \x03(\x0b\x32\x1c.gearwatch.v1.DetectorStatus\"h\n\x0e\x44\x65tectorStatus\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05phase\x18\x02 \x01(\t\x12\x19\n\x11learning_progress\x18\x03 \x01(\x01\x12\x11\n\tthreshold\x18\x04 \x01(\x01\x12\x0b\n\x03\x63\x64\x64\x18\x05 \x01(\r*K\n\x0fProtocolVersion\x12 \n\x1cPROTOCOL_VERSION_UNSPECIFIED\x10\x00\x12\x16\n\x12PROTOCOL_VERSION_1\x10\x01\x32O\n\x06Ingest\x12\x45\n\x06Stream\x12\x1a.gearwatch.v1.AgentMessage\x1a\x1b.gearwatch.v1.ServerMessage(\x01\x30\x01\x32\xbc\x02\n\x05\x41\x64min\x12\x46\n\x07Relearn\x12\x1c.gearwatch.v1.RelearnRequest\x1a\x1d.gearwatch.v1.RelearnResponse\x12\x43\n\x06Status\x12\x1b.gearwatch.v1.StatusRequest\x1a\x1c.gearwatch.v1.StatusResponse\x12[\n\x0eImportBaseline\x12#.gearwatch.v1.ImportBaselineRequest\x1a$.gearwatch.v1.ImportBaselineResponse\x12I\n\x08\x45vidence\x12\x1d.gearwatch.v1.EvidenceRequest\x1a\x1e.gearwatch.v1.EvidenceResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'gearwatch.v1.ingest_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_PROTOCOLVERSION']._serialized_start=1774
-  _globals['_PROTOCOLVERSION']._serialized_end=1849
+  _globals['_PROTOCOLVERSION']._serialized_start=1976
+  _globals['_PROTOCOLVERSION']._serialized_end=2051
   _globals['_AGENTMESSAGE']._serialized_start=43
   _globals['_AGENTMESSAGE']._serialized_end=146
   _globals['_HELLO']._serialized_start=148
@@ -44,33 +44,41 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_GAP_REASON']._serialized_start=413
   _globals['_GAP_REASON']._serialized_end=482
   _globals['_FRAME']._serialized_start=485
-  _globals['_FRAME']._serialized_end=634
-  _globals['_SERVERMESSAGE']._serialized_start=636
-  _globals['_SERVERMESSAGE']._serialized_end=735
-  _globals['_ASSETPOSITION']._serialized_start=737
-  _globals['_ASSETPOSITION']._serialized_end=818
-  _globals['_WELCOME']._serialized_start=821
-  _globals['_WELCOME']._serialized_end=955
-  _globals['_ACK']._serialized_start=957
-  _globals['_ACK']._serialized_end=1055
-  _globals['_REJECTION']._serialized_start=1058
-  _globals['_REJECTION']._serialized_end=1384
-  _globals['_REJECTION_REASON']._serialized_start=1170
-  _globals['_REJECTION_REASON']._serialized_end=1384
-  _globals['_RELEARNREQUEST']._serialized_start=1386
-  _globals['_RELEARNREQUEST']._serialized_end=1417
-  _globals['_RELEARNRESPONSE']._serialized_start=1419
-  _globals['_RELEARNRESPONSE']._serialized_end=1436
-  _globals['_STATUSREQUEST']._serialized_start=1438
-  _globals['_STATUSREQUEST']._serialized_end=1453
-  _globals['_STATUSRESPONSE']._serialized_start=1455
-  _globals['_STATUSRESPONSE']._serialized_end=1514
-  _globals['_ASSETSTATUS']._serialized_start=1517
-  _globals['_ASSETSTATUS']._serialized_end=1666
-  _globals['_DETECTORSTATUS']._serialized_start=1668
-  _globals['_DETECTORSTATUS']._serialized_end=1772
-  _globals['_INGEST']._serialized_start=1851
-  _globals['_INGEST']._serialized_end=1930
-  _globals['_ADMIN']._serialized_start=1933
-  _globals['_ADMIN']._serialized_end=2081
+  _globals['_FRAME']._serialized_end=662
+  _globals['_SERVERMESSAGE']._serialized_start=664
+  _globals['_SERVERMESSAGE']._serialized_end=763
+  _globals['_ASSETPOSITION']._serialized_start=765
+  _globals['_ASSETPOSITION']._serialized_end=846
+  _globals['_WELCOME']._serialized_start=849
+  _globals['_WELCOME']._serialized_end=983
+  _globals['_ACK']._serialized_start=985
+  _globals['_ACK']._serialized_end=1083
+  _globals['_REJECTION']._serialized_start=1086
+  _globals['_REJECTION']._serialized_end=1412
+  _globals['_REJECTION_REASON']._serialized_start=1198
+  _globals['_REJECTION_REASON']._serialized_end=1412
+  _globals['_RELEARNREQUEST']._serialized_start=1414
+  _globals['_RELEARNREQUEST']._serialized_end=1445
+  _globals['_RELEARNRESPONSE']._serialized_start=1447
+  _globals['_RELEARNRESPONSE']._serialized_end=1464
+  _globals['_IMPORTBASELINEREQUEST']._serialized_start=1466
+  _globals['_IMPORTBASELINEREQUEST']._serialized_end=1522
+  _globals['_IMPORTBASELINERESPONSE']._serialized_start=1524
+  _globals['_IMPORTBASELINERESPONSE']._serialized_end=1567
+  _globals['_EVIDENCEREQUEST']._serialized_start=1569
+  _globals['_EVIDENCEREQUEST']._serialized_end=1601
+  _globals['_EVIDENCERESPONSE']._serialized_start=1603
+  _globals['_EVIDENCERESPONSE']._serialized_end=1638
+  _globals['_STATUSREQUEST']._serialized_start=1640
+  _globals['_STATUSREQUEST']._serialized_end=1655
+  _globals['_STATUSRESPONSE']._serialized_start=1657
+  _globals['_STATUSRESPONSE']._serialized_end=1716
+  _globals['_ASSETSTATUS']._serialized_start=1719
+  _globals['_ASSETSTATUS']._serialized_end=1868
+  _globals['_DETECTORSTATUS']._serialized_start=1870
+  _globals['_DETECTORSTATUS']._serialized_end=1974
+  _globals['_INGEST']._serialized_start=2053
+  _globals['_INGEST']._serialized_end=2132
+  _globals['_ADMIN']._serialized_start=2135
+  _globals['_ADMIN']._serialized_end=2451
 # @@protoc_insertion_point(module_scope)

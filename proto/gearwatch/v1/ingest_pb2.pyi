@@ -61,20 +61,22 @@ class Gap(_message.Message):
     def __init__(self, asset: _Optional[str] = ..., first_sequence: _Optional[int] = ..., last_sequence: _Optional[int] = ..., reason: _Optional[_Union[Gap.Reason, str]] = ...) -> None: ...
 
 class Frame(_message.Message):
-    __slots__ = ("asset", "sequence", "samples_per_rev", "timestamp_unix_nano", "speed_rpm", "samples")
+    __slots__ = ("asset", "sequence", "samples_per_rev", "timestamp_unix_nano", "speed_rpm", "samples", "load")
     ASSET_FIELD_NUMBER: _ClassVar[int]
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     SAMPLES_PER_REV_FIELD_NUMBER: _ClassVar[int]
     TIMESTAMP_UNIX_NANO_FIELD_NUMBER: _ClassVar[int]
     SPEED_RPM_FIELD_NUMBER: _ClassVar[int]
     SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    LOAD_FIELD_NUMBER: _ClassVar[int]
     asset: str
     sequence: int
     samples_per_rev: int
     timestamp_unix_nano: int
     speed_rpm: float
     samples: bytes
-    def __init__(self, asset: _Optional[str] = ..., sequence: _Optional[int] = ..., samples_per_rev: _Optional[int] = ..., timestamp_unix_nano: _Optional[int] = ..., speed_rpm: _Optional[float] = ..., samples: _Optional[bytes] = ...) -> None: ...
+    load: float
+    def __init__(self, asset: _Optional[str] = ..., sequence: _Optional[int] = ..., samples_per_rev: _Optional[int] = ..., timestamp_unix_nano: _Optional[int] = ..., speed_rpm: _Optional[float] = ..., samples: _Optional[bytes] = ..., load: _Optional[float] = ...) -> None: ...
 
 class ServerMessage(_message.Message):
     __slots__ = ("welcome", "ack")
@@ -157,6 +159,32 @@ class RelearnRequest(_message.Message):
 class RelearnResponse(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
+
+class ImportBaselineRequest(_message.Message):
+    __slots__ = ("asset", "baseline")
+    ASSET_FIELD_NUMBER: _ClassVar[int]
+    BASELINE_FIELD_NUMBER: _ClassVar[int]
+    asset: str
+    baseline: bytes
+    def __init__(self, asset: _Optional[str] = ..., baseline: _Optional[bytes] = ...) -> None: ...
+
+class ImportBaselineResponse(_message.Message):
+    __slots__ = ("detectors",)
+    DETECTORS_FIELD_NUMBER: _ClassVar[int]
+    detectors: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, detectors: _Optional[_Iterable[str]] = ...) -> None: ...
+
+class EvidenceRequest(_message.Message):
+    __slots__ = ("asset",)
+    ASSET_FIELD_NUMBER: _ClassVar[int]
+    asset: str
+    def __init__(self, asset: _Optional[str] = ...) -> None: ...
+
+class EvidenceResponse(_message.Message):
+    __slots__ = ("records",)
+    RECORDS_FIELD_NUMBER: _ClassVar[int]
+    records: _containers.RepeatedScalarFieldContainer[bytes]
+    def __init__(self, records: _Optional[_Iterable[bytes]] = ...) -> None: ...
 
 class StatusRequest(_message.Message):
     __slots__ = ()

@@ -126,6 +126,16 @@ class AdminStub:
                 request_serializer=gearwatch_dot_v1_dot_ingest__pb2.StatusRequest.SerializeToString,
                 response_deserializer=gearwatch_dot_v1_dot_ingest__pb2.StatusResponse.FromString,
                 _registered_method=True)
+        self.ImportBaseline = channel.unary_unary(
+                '/gearwatch.v1.Admin/ImportBaseline',
+                request_serializer=gearwatch_dot_v1_dot_ingest__pb2.ImportBaselineRequest.SerializeToString,
+                response_deserializer=gearwatch_dot_v1_dot_ingest__pb2.ImportBaselineResponse.FromString,
+                _registered_method=True)
+        self.Evidence = channel.unary_unary(
+                '/gearwatch.v1.Admin/Evidence',
+                request_serializer=gearwatch_dot_v1_dot_ingest__pb2.EvidenceRequest.SerializeToString,
+                response_deserializer=gearwatch_dot_v1_dot_ingest__pb2.EvidenceResponse.FromString,
+                _registered_method=True)
 
 
 class AdminServicer:
@@ -147,6 +157,26 @@ class AdminServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ImportBaseline(self, request, context):
+        """Replace an asset's learned baseline by one learned elsewhere (a
+        known-good recording, `gearwatch replay --baseline-out FILE`): the asset
+        monitors against it from its next revolution. INVALID_ARGUMENT if the
+        baseline is damaged or does not fit the asset's pipeline (the reason
+        names what differs), NOT_FOUND if the server knows no such asset.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def Evidence(self, request, context):
+        """The evidence the server kept for an asset's most recent flagged
+        revolutions (a bounded ring per asset), newest last, for
+        `gearwatch inspect`. NOT_FOUND if the server knows no such asset.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_AdminServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -159,6 +189,16 @@ def add_AdminServicer_to_server(servicer, server):
                     servicer.Status,
                     request_deserializer=gearwatch_dot_v1_dot_ingest__pb2.StatusRequest.FromString,
                     response_serializer=gearwatch_dot_v1_dot_ingest__pb2.StatusResponse.SerializeToString,
+            ),
+            'ImportBaseline': grpc.unary_unary_rpc_method_handler(
+                    servicer.ImportBaseline,
+                    request_deserializer=gearwatch_dot_v1_dot_ingest__pb2.ImportBaselineRequest.FromString,
+                    response_serializer=gearwatch_dot_v1_dot_ingest__pb2.ImportBaselineResponse.SerializeToString,
+            ),
+            'Evidence': grpc.unary_unary_rpc_method_handler(
+                    servicer.Evidence,
+                    request_deserializer=gearwatch_dot_v1_dot_ingest__pb2.EvidenceRequest.FromString,
+                    response_serializer=gearwatch_dot_v1_dot_ingest__pb2.EvidenceResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -216,6 +256,60 @@ class Admin:
             '/gearwatch.v1.Admin/Status',
             gearwatch_dot_v1_dot_ingest__pb2.StatusRequest.SerializeToString,
             gearwatch_dot_v1_dot_ingest__pb2.StatusResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ImportBaseline(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/gearwatch.v1.Admin/ImportBaseline',
+            gearwatch_dot_v1_dot_ingest__pb2.ImportBaselineRequest.SerializeToString,
+            gearwatch_dot_v1_dot_ingest__pb2.ImportBaselineResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Evidence(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/gearwatch.v1.Admin/Evidence',
+            gearwatch_dot_v1_dot_ingest__pb2.EvidenceRequest.SerializeToString,
+            gearwatch_dot_v1_dot_ingest__pb2.EvidenceResponse.FromString,
             options,
             channel_credentials,
             insecure,
