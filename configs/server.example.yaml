@@ -90,10 +90,16 @@ default_pipeline:
   #   name:   instance name, the `detector` metric label (default: plugin)
   #   plugin: registered detector name (`gearwatch plugins` lists them)
   #   params: the detector's parameters
+  # gear_health (the fused gear indicators; README, "Gear diagnostics")
+  # runs without a tooth count on the indicators that need none; give it the
+  # tooth count of the monitored gear where you know it:
+  #   - {plugin: gear_health, params: {teeth: 20}}
+  # The shipped GearToothFault alert pages on optimal_filter and gear_health.
   detectors:
     - optimal_filter
     - kurtosis
     - cepstrum
+    - gear_health
   # Sensor-fault checks, run on every revolution before the detectors. A
   # revolution they flag (clipped, a flat line, a missed encoder pulse) is
   # neither learned nor scored, so it cannot shift a baseline or raise C_dd;

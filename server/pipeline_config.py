@@ -78,9 +78,16 @@ DEFAULT_PIPELINE = PipelineConfig(
         DetectorSpec("optimal_filter", "optimal_filter"),
         DetectorSpec("kurtosis", "kurtosis"),
         DetectorSpec("cepstrum", "cepstrum"),
+        DetectorSpec("gear_health", "gear_health"),
     )
 )
-"""The default pipeline: the optimal filter and both baselines."""
+"""The default pipeline: the optimal filter, both of the paper's baselines, ``gear_health``.
+
+The optimal filter is the default detector (the paper's method, and what the
+shipped alert was written for); ``gear_health`` runs beside it with its
+default parameters (no tooth count: the indicators that need none), and the
+shipped ``GearToothFault`` alert pages on either.
+"""
 
 COMPARE_PIPELINE = PipelineConfig(
     detectors=(
@@ -88,9 +95,13 @@ COMPARE_PIPELINE = PipelineConfig(
         DetectorSpec("optimal_filter_relative", "optimal_filter", {"relative": True}),
         DetectorSpec("kurtosis", "kurtosis"),
         DetectorSpec("cepstrum", "cepstrum"),
+        DetectorSpec("rms", "rms"),
+        DetectorSpec("gear_health", "gear_health"),
+        DetectorSpec("fm4", "fm4"),
     )
 )
-"""What ``gearwatch compare`` runs by default: both optimal-filter scores and the baselines."""
+"""What ``gearwatch compare`` runs by default: both optimal-filter scores, the baselines
+(kurtosis, cepstrum and the plain level rule RMS), ``gear_health`` and FM4."""
 
 
 def _detector_spec(item: Any, where: str) -> DetectorSpec:

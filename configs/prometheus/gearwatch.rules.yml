@@ -4,9 +4,10 @@
 # relative to prometheus.yml). Unit tests: `promtool test rules configs/prometheus/tests/*.yml`.
 # Runbooks: docs/deployment.md, one section per alert (the `runbook` annotation).
 #
-# Severities: `page` wakes someone (only GearToothFault: the optimal_filter detector
-# says a gear is damaged); `warning` is for the working day (the monitoring itself
-# is impaired). The Alertmanager example routes on these two values.
+# Severities: `page` wakes someone (only GearToothFault: the optimal_filter or the
+# gear_health detector says a gear is damaged); `warning` is for the working day
+# (the monitoring itself is impaired). The Alertmanager example routes on these
+# two values.
 #
 # Every series keeps the target labels of the scrape (job, instance, site, plant),
 # so alerts name the plant as well as the asset.
@@ -52,11 +53,19 @@ groups:
       #   3. both held at every evaluation for 5 minutes (`for:`).
       # A fault appearing abruptly therefore pages after about 10 minutes
       # (5 for the fraction to pass 0.5, 5 of `for:`).
+      # Two detectors page, each alone, and the alert carries the `detector`
+      # label of the one that raised it (both at once: two alerts): the paper's
+      # optimal_filter, and gear_health, the fused gear indicators of the
+      # synchronous average (README, "Which detector"). The baselines
+      # (kurtosis, cepstrum, rms, the single indicators) never page. THE TWO
+      # NAMES ARE THE DETECTOR INSTANCE NAMES of the server's pipeline: an
+      # instance configured under another name (`name:` in the pipeline) pages
+      # only once it is added to both matchers below.
       - alert: GearToothFault
         expr: |
-          asset_detector:gearwatch_revolutions_flagged:ratio_rate10m{detector="optimal_filter"} >= 0.5
+          asset_detector:gearwatch_revolutions_flagged:ratio_rate10m{detector=~"optimal_filter|gear_health"} >= 0.5
           and
-          max_over_time(gearwatch_cdd{detector="optimal_filter"}[2m]) == 1
+          max_over_time(gearwatch_cdd{detector=~"optimal_filter|gear_health"}[2m]) == 1
         for: 5m
         labels:
           severity: page
@@ -65,7 +74,7 @@ groups:
           description: >-
             Detector {{ $labels.detector }} on asset {{ $labels.asset }} has flagged
             {{ $value | humanizePercentage }} of the revolutions of the last 10 minutes.
-            Last revolution: σ_r² = {{ with printf "gearwatch_residual_variance{instance=%q,asset=%q,detector=%q}" $labels.instance $labels.asset $labels.detector | query }}{{ . | first | value | printf "%.4g" }}{{ else }}n/a{{ end }}
+            Last revolution: score = {{ with printf "gearwatch_score{instance=%q,asset=%q,detector=%q}" $labels.instance $labels.asset $labels.detector | query }}{{ . | first | value | printf "%.4g" }}{{ else }}n/a{{ end }}
             against S_d = {{ with printf "gearwatch_threshold{instance=%q,asset=%q,detector=%q}" $labels.instance $labels.asset $labels.detector | query }}{{ . | first | value | printf "%.4g" }}{{ else }}n/a{{ end }}.
           runbook: docs/deployment.md#geartoothfault
 

@@ -46,6 +46,7 @@ from typing import Any, NoReturn
 import pytest
 import yaml
 
+from gearwatch.server.pipeline_config import DEFAULT_PIPELINE
 from tests.configs.dashboards import (
     ALERTMANAGER_EXAMPLE,
     PROMETHEUS_EXAMPLE,
@@ -470,11 +471,13 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
             progress = stack.prometheus.query(
                 f'gearwatch_learning_progress_ratio{{asset=~"{FAULTY}|{HEALTHY}"}}'
             )
-            return len(progress) == 6 and all(float(s["value"][1]) == 1 for s in progress)
+            return len(progress) == 2 * len(DEFAULT_PIPELINE.detectors) and all(
+                float(s["value"][1]) == 1 for s in progress
+            )
 
         wait_for(
             both_monitoring,
-            what="both assets past learning in Prometheus (3 detectors each)",
+            what="both assets past learning in Prometheus (every default detector)",
             timeout=CONDITION_TIMEOUT,
             diagnose=stack.diagnose,
         )
@@ -519,7 +522,11 @@ def test_gear_fault_alert_fires_for_the_faulty_asset_only_and_reaches_the_webhoo
     def firing_for_the_faulty_asset_only() -> list[dict[str, Any]]:
         if stack.alerts("GearToothFault", asset=HEALTHY):
             stack.fail(f"GearToothFault is active for the {HEALTHY} asset")
-        return stack.alerts("GearToothFault", asset=FAULTY, state="firing")
+        # gear_health may page for the spall too (its own alert, named so);
+        # this test follows the paper's detector's
+        return stack.alerts(
+            "GearToothFault", asset=FAULTY, detector="optimal_filter", state="firing"
+        )
 
     (alert,) = wait_for(
         firing_for_the_faulty_asset_only,
@@ -533,7 +540,7 @@ def test_gear_fault_alert_fires_for_the_faulty_asset_only_and_reaches_the_webhoo
     assert stack.value(flagged) == 1
 
     ((notification, received),) = wait_for(
-        lambda: stack.received("GearToothFault", asset=FAULTY)[:1],
+        lambda: stack.received("GearToothFault", asset=FAULTY, detector="optimal_filter")[:1],
         what=f"GearToothFault for {FAULTY} at the webhook",
         timeout=CONDITION_TIMEOUT,
         diagnose=stack.diagnose,
@@ -555,7 +562,7 @@ def test_gear_fault_alert_fires_for_the_faulty_asset_only_and_reaches_the_webhoo
         assert labels.get(key) == value, (key, labels)
     annotations = received["annotations"]
     assert FAULTY in annotations["summary"], annotations
-    # σ_r² and S_d are queried by the description's template: both found.
+    # the score (σ_r²) and S_d are queried by the description's template: both found.
     assert "n/a" not in annotations["description"], annotations
     assert annotations["runbook"] == "docs/deployment.md#geartoothfault"
 

@@ -89,6 +89,10 @@ def test_alertmanager_example_config() -> None:
 # --- the unit tests guard the debounce and the asset label --------------------
 
 
+PAGING = '{detector=~"optimal_filter|gear_health"}'
+"""The matcher of the detectors that page (the detector instance names)."""
+
+
 def _without_for(rule: dict[str, Any]) -> None:
     del rule["for"]
 
@@ -103,24 +107,21 @@ def _blank_asset_label(rule: dict[str, Any]) -> None:
 
 def _gauge_only(rule: dict[str, Any]) -> None:
     # Drop the counter condition: a stale C_dd = 1 of a stopped agent would page.
-    rule["expr"] = 'max_over_time(gearwatch_cdd{detector="optimal_filter"}[2m]) == 1'
+    rule["expr"] = f"max_over_time(gearwatch_cdd{PAGING}[2m]) == 1"
 
 
 def _instant_gauge(rule: dict[str, Any]) -> None:
     # The instant gauge instead of its 2-minute window: one healthy-looking
     # revolution at a scrape restarts `for:`, and a real fault may never page.
     rule["expr"] = rule["expr"].replace(
-        'max_over_time(gearwatch_cdd{detector="optimal_filter"}[2m])',
-        'gearwatch_cdd{detector="optimal_filter"}',
+        f"max_over_time(gearwatch_cdd{PAGING}[2m])",
+        f"gearwatch_cdd{PAGING}",
     )
 
 
 def _counters_only(rule: dict[str, Any]) -> None:
     # Drop the gauge condition: a repaired asset would go on paging for minutes.
-    rule["expr"] = (
-        'asset_detector:gearwatch_revolutions_flagged:ratio_rate10m{detector="optimal_filter"}'
-        " >= 0.5"
-    )
+    rule["expr"] = f"asset_detector:gearwatch_revolutions_flagged:ratio_rate10m{PAGING} >= 0.5"
 
 
 def _silent_without_age_guard(rule: dict[str, Any]) -> None:
@@ -130,10 +131,21 @@ def _silent_without_age_guard(rule: dict[str, Any]) -> None:
 
 def _any_detector(rule: dict[str, Any]) -> None:
     # Page on the baselines too.
-    rule["expr"] = rule["expr"].replace('{detector="optimal_filter"}', "")
+    rule["expr"] = rule["expr"].replace(PAGING, "")
+
+
+def _optimal_filter_only(rule: dict[str, Any]) -> None:
+    # Page on the paper's detector alone: a gear_health fault would page nobody.
+    rule["expr"] = rule["expr"].replace(PAGING, '{detector="optimal_filter"}')
+
+
+def _gear_health_only(rule: dict[str, Any]) -> None:
+    # Page on gear_health alone: the paper's detector, the default, would page nobody.
+    rule["expr"] = rule["expr"].replace(PAGING, '{detector="gear_health"}')
 
 
 FAULT_CASE = "a sustained fault pages after the debounce, with the asset label"
+BOTH_CASE = "gear_health pages alone and is named; both detectors give two alerts"
 SILENT_CASE = "a silent agent fires after the configured time"
 
 # mutation -> (alert, how it is weakened, the unit test case that must catch it)
@@ -157,6 +169,8 @@ MUTATIONS: dict[str, tuple[str, Callable[[dict[str, Any]], None], str]] = {
         "a fault flagging most but not all revolutions pages although the gauge flickers",
     ),
     "GearToothFault on every detector": ("GearToothFault", _any_detector, "baselines stay quiet"),
+    "GearToothFault on optimal_filter only": ("GearToothFault", _optimal_filter_only, BOTH_CASE),
+    "GearToothFault on gear_health only": ("GearToothFault", _gear_health_only, FAULT_CASE),
     "GearwatchAgentSilent without for": ("GearwatchAgentSilent", _without_for, SILENT_CASE),
     "GearwatchAgentSilent sum without (asset)": (
         "GearwatchAgentSilent",
@@ -258,7 +272,7 @@ def test_the_expected_alerts_exist_and_are_debounced() -> None:
     for rule in alerts(rules):
         assert rule.get("for"), f"{rule['alert']}: no for:"
     fault = alert(rules, "GearToothFault")
-    assert 'detector="optimal_filter"' in fault["expr"]
+    assert fault["expr"].count(PAGING) == 2, fault["expr"]
     assert "gearwatch_cdd" in fault["expr"]
     assert "gearwatch_revolutions_flagged" in fault["expr"]
 

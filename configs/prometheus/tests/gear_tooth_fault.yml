@@ -1,4 +1,5 @@
-# GearToothFault: pages on a sustained optimal_filter fault only.
+# GearToothFault: pages on a sustained optimal_filter or gear_health fault only,
+# each alert naming the detector that raised it.
 #
 # Series are scraped every 15 s. A gearbox sends 250 revolutions per scrape
 # (1000 rpm). "Fault from 10m15s" means every revolution from then on is
@@ -21,7 +22,7 @@ tests:
         values: '0x40 250+250x79'
       - series: 'gearwatch_cdd{job="gearwatch",instance="127.0.0.1:9109",site="lyon",plant="press-line-2",asset="gearbox-01",detector="optimal_filter"}'
         values: '0x40 1x79'
-      - series: 'gearwatch_residual_variance{job="gearwatch",instance="127.0.0.1:9109",site="lyon",plant="press-line-2",asset="gearbox-01",detector="optimal_filter"}'
+      - series: 'gearwatch_score{job="gearwatch",instance="127.0.0.1:9109",site="lyon",plant="press-line-2",asset="gearbox-01",detector="optimal_filter"}'
         values: '0.8x40 3.25x79'
       - series: 'gearwatch_threshold{job="gearwatch",instance="127.0.0.1:9109",site="lyon",plant="press-line-2",asset="gearbox-01",detector="optimal_filter"}'
         values: '1.9x120'
@@ -59,7 +60,7 @@ tests:
               detector: optimal_filter
             exp_annotations:
               summary: "Gear fault on gearbox-01 (press-line-2): optimal_filter C_dd = 1"
-              description: "Detector optimal_filter on asset gearbox-01 has flagged 100% of the revolutions of the last 10 minutes. Last revolution: σ_r² = 3.25 against S_d = 1.9."
+              description: "Detector optimal_filter on asset gearbox-01 has flagged 100% of the revolutions of the last 10 minutes. Last revolution: score = 3.25 against S_d = 1.9."
               runbook: docs/deployment.md#geartoothfault
 
   - name: a single flagged revolution does not page
@@ -127,7 +128,7 @@ tests:
               detector: optimal_filter
             exp_annotations:
               summary: "Gear fault on gearbox-01: optimal_filter C_dd = 1"
-              description: "Detector optimal_filter on asset gearbox-01 has flagged 60% of the revolutions of the last 10 minutes. Last revolution: σ_r² = n/a against S_d = n/a."
+              description: "Detector optimal_filter on asset gearbox-01 has flagged 60% of the revolutions of the last 10 minutes. Last revolution: score = n/a against S_d = n/a."
               runbook: docs/deployment.md#geartoothfault
 
   - name: a borderline asset flagging under half of its revolutions does not page
@@ -169,7 +170,7 @@ tests:
               detector: optimal_filter
             exp_annotations:
               summary: "Gear fault on gearbox-01: optimal_filter C_dd = 1"
-              description: "Detector optimal_filter on asset gearbox-01 has flagged 100% of the revolutions of the last 10 minutes. Last revolution: σ_r² = n/a against S_d = n/a."
+              description: "Detector optimal_filter on asset gearbox-01 has flagged 100% of the revolutions of the last 10 minutes. Last revolution: score = n/a against S_d = n/a."
               runbook: docs/deployment.md#geartoothfault
       # Within the gauge's 2-minute window: still firing.
       - eval_time: 26m
@@ -183,7 +184,7 @@ tests:
               detector: optimal_filter
             exp_annotations:
               summary: "Gear fault on gearbox-01: optimal_filter C_dd = 1"
-              description: "Detector optimal_filter on asset gearbox-01 has flagged 90% of the revolutions of the last 10 minutes. Last revolution: σ_r² = n/a against S_d = n/a."
+              description: "Detector optimal_filter on asset gearbox-01 has flagged 90% of the revolutions of the last 10 minutes. Last revolution: score = n/a against S_d = n/a."
               runbook: docs/deployment.md#geartoothfault
       # No flagged revolution for 2 minutes: resolved, while the fraction is still high.
       - eval_time: 27m30s
@@ -192,3 +193,101 @@ tests:
       - eval_time: 40m
         alertname: GearToothFault
         exp_alerts: []
+
+  - name: gear_health pages alone and is named; both detectors give two alerts; other detectors never page
+    interval: 15s
+    input_series:
+      # gearbox-01: gear_health flags every revolution from 10m15s, the optimal filter nothing.
+      - series: 'gearwatch_revolutions_total{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-01"}'
+        values: '0+250x120'
+      - series: 'gearwatch_revolutions_flagged_total{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-01",detector="gear_health"}'
+        values: '0x40 250+250x79'
+      - series: 'gearwatch_cdd{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-01",detector="gear_health"}'
+        values: '0x40 1x79'
+      - series: 'gearwatch_score{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-01",detector="gear_health"}'
+        values: '1x40 9.5x79'
+      - series: 'gearwatch_threshold{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-01",detector="gear_health"}'
+        values: '3.1x120'
+      - series: 'gearwatch_revolutions_flagged_total{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-01",detector="optimal_filter"}'
+        values: '0x120'
+      - series: 'gearwatch_cdd{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-01",detector="optimal_filter"}'
+        values: '0x120'
+      # gearbox-02: both page-worthy detectors flag from the start.
+      - series: 'gearwatch_revolutions_total{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-02"}'
+        values: '0+250x120'
+      - series: 'gearwatch_revolutions_flagged_total{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-02",detector="gear_health"}'
+        values: '0+250x120'
+      - series: 'gearwatch_cdd{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-02",detector="gear_health"}'
+        values: '1x120'
+      - series: 'gearwatch_revolutions_flagged_total{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-02",detector="optimal_filter"}'
+        values: '0+250x120'
+      - series: 'gearwatch_cdd{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-02",detector="optimal_filter"}'
+        values: '1x120'
+      # gearbox-03: a single gear indicator and the RMS baseline flag everything; neither pages.
+      - series: 'gearwatch_revolutions_total{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-03"}'
+        values: '0+250x120'
+      - series: 'gearwatch_revolutions_flagged_total{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-03",detector="fm4"}'
+        values: '0+250x120'
+      - series: 'gearwatch_cdd{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-03",detector="fm4"}'
+        values: '1x120'
+      - series: 'gearwatch_revolutions_flagged_total{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-03",detector="rms"}'
+        values: '0+250x120'
+      - series: 'gearwatch_cdd{job="gearwatch",instance="127.0.0.1:9109",asset="gearbox-03",detector="rms"}'
+        values: '1x120'
+    alert_rule_test:
+      - eval_time: 18m
+        alertname: GearToothFault
+        exp_alerts:
+          - exp_labels:
+              severity: page
+              job: gearwatch
+              instance: 127.0.0.1:9109
+              asset: gearbox-02
+              detector: gear_health
+            exp_annotations:
+              summary: "Gear fault on gearbox-02: gear_health C_dd = 1"
+              description: "Detector gear_health on asset gearbox-02 has flagged 100% of the revolutions of the last 10 minutes. Last revolution: score = n/a against S_d = n/a."
+              runbook: docs/deployment.md#geartoothfault
+          - exp_labels:
+              severity: page
+              job: gearwatch
+              instance: 127.0.0.1:9109
+              asset: gearbox-02
+              detector: optimal_filter
+            exp_annotations:
+              summary: "Gear fault on gearbox-02: optimal_filter C_dd = 1"
+              description: "Detector optimal_filter on asset gearbox-02 has flagged 100% of the revolutions of the last 10 minutes. Last revolution: score = n/a against S_d = n/a."
+              runbook: docs/deployment.md#geartoothfault
+      - eval_time: 22m
+        alertname: GearToothFault
+        exp_alerts:
+          - exp_labels:
+              severity: page
+              job: gearwatch
+              instance: 127.0.0.1:9109
+              asset: gearbox-01
+              detector: gear_health
+            exp_annotations:
+              summary: "Gear fault on gearbox-01: gear_health C_dd = 1"
+              description: "Detector gear_health on asset gearbox-01 has flagged 100% of the revolutions of the last 10 minutes. Last revolution: score = 9.5 against S_d = 3.1."
+              runbook: docs/deployment.md#geartoothfault
+          - exp_labels:
+              severity: page
+              job: gearwatch
+              instance: 127.0.0.1:9109
+              asset: gearbox-02
+              detector: gear_health
+            exp_annotations:
+              summary: "Gear fault on gearbox-02: gear_health C_dd = 1"
+              description: "Detector gear_health on asset gearbox-02 has flagged 100% of the revolutions of the last 10 minutes. Last revolution: score = n/a against S_d = n/a."
+              runbook: docs/deployment.md#geartoothfault
+          - exp_labels:
+              severity: page
+              job: gearwatch
+              instance: 127.0.0.1:9109
+              asset: gearbox-02
+              detector: optimal_filter
+            exp_annotations:
+              summary: "Gear fault on gearbox-02: optimal_filter C_dd = 1"
+              description: "Detector optimal_filter on asset gearbox-02 has flagged 100% of the revolutions of the last 10 minutes. Last revolution: score = n/a against S_d = n/a."
+              runbook: docs/deployment.md#geartoothfault

@@ -69,7 +69,10 @@ def test_a_wrong_sequence_of_revolutions_is_caught(pool: np.ndarray, order: list
 
 def test_a_state_of_other_parameters_is_caught(pool: np.ndarray) -> None:
     other = PipelineConfig(
-        tuple(replace(d, params={"fm": 1.5}) for d in PIPELINE.detectors),
+        tuple(
+            replace(d, params={"fm": 1.5}) if d.plugin == "optimal_filter" else d
+            for d in PIPELINE.detectors
+        ),
         learn_revolutions=PIPELINE.learn_revolutions,
     )
     record = served(list(range(COUNT)), pool, [16] * 4, config=other)
