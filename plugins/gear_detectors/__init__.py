@@ -1,9 +1,16 @@
-"""Gear detectors on the synchronous average: one per standard indicator, and ``gear_health``.
+"""Gear detectors on the synchronous average: one per indicator, ``gear_health``, and more.
+
+``optimal_filter_residual`` runs the paper's optimal filter on the synchronous
+residual (each revolution minus the regular signal of its TSA).
 
 Built on `gearwatch.plugins.gear` (the numerics) and the contract v2 base
 classes; registered by `gearwatch.plugins.builtin` like every built-in.
 """
 
+from gearwatch.plugins.gear_detectors.ar_residual import (
+    OptimalFilterResidualDetector,
+    SynchronousResidualStream,
+)
 from gearwatch.plugins.gear_detectors.health import (
     DEFAULT_PFA,
     FUSABLE,
@@ -30,6 +37,8 @@ __all__ = [
     "GearHealthDetector",
     "IndicatorDetector",
     "IndicatorStream",
+    "OptimalFilterResidualDetector",
+    "SynchronousResidualStream",
     "default_indicators",
     "ledoit_wolf",
 ]
