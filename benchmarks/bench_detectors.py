@@ -41,7 +41,7 @@ __all__ = ["run"]
 BLOCK = 16
 """Revolutions per call, as after one 16-revolution message."""
 
-DETECTORS = ("optimal_filter", "kurtosis", "cepstrum", "gear_health")
+DETECTORS = ("optimal_filter", "kurtosis", "cepstrum", "gear_health", "optimal_filter_residual")
 TARGET_RATIO = 1000.0
 """optimal_filter must be at least this many times faster than the loop."""
 
@@ -66,8 +66,12 @@ def _rate(step: Callable[[], int], seconds: float, *, warm: bool = True) -> floa
             return done / elapsed
 
 
-PARAMS: dict[str, dict[str, Any]] = {"gear_health": {"teeth": 20}}
-"""Parameters by detector: gear_health with the simulated pinion's 20 teeth (its full set)."""
+PARAMS: dict[str, dict[str, Any]] = {
+    "gear_health": {"teeth": 20},
+    "optimal_filter_residual": {"teeth": 20},
+}
+"""Parameters by detector: the simulated pinion's 20 teeth for those that use them
+(gear_health's full indicator set; the mesh taken out of the residual)."""
 
 
 def _detector(name: str, learn: NDArray[np.float64]) -> Detector:

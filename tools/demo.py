@@ -84,24 +84,41 @@ def _value(samples: Mapping[str, Mapping[Any, float]], name: str, **labels: str)
     return samples.get(name, {}).get(tuple(sorted(labels.items())), math.nan)
 
 
+def _decision(cdd: float) -> str:
+    """C_dd as the table shows it: FAULT, 0, or ``-`` when the server has none yet."""
+    if math.isnan(cdd):
+        return "-"
+    return "FAULT" if cdd == 1 else "0"
+
+
 def format_table(samples: Mapping[str, Mapping[Any, float]], assets: list[str]) -> str:
-    """The live table: asset, revolutions, phase, σ_r², S_d, C_dd (optimal filter)."""
+    """The live table: the optimal filter's σ_r², S_d, C_dd, and gear_health's beside it.
+
+    The two detectors the shipped alert pages on: the paper's optimal filter
+    (the default detector) and ``gear_health`` (its severity, score / S_d:
+    0.75 warns, 1 is C_dd = 1).
+    """
     lines = [
-        f"{'asset':<12} {'revs':>6} {'phase':<14} {'σ_r²':>10} {'S_d':>10} {'C_dd':>4}"
-        f"  {'flagged':>7}"
+        f"{'asset':<12} {'revs':>6} {'phase':<14} {'σ_r²':>10} {'S_d':>10} {'C_dd':>5}"
+        f"  {'flagged':>7}  {'gear_health':>11} {'C_dd':>5} {'flagged':>7}"
     ]
     for asset in assets:
         d = {"asset": asset, "detector": "optimal_filter"}
+        h = {"asset": asset, "detector": "gear_health"}
         progress = _value(samples, "gearwatch_learning_progress_ratio", **d)
         phase = "monitoring" if progress >= 1 else f"learning {100 * progress:3.0f} %"
         revs = _value(samples, "gearwatch_revolutions_total", asset=asset)
         cdd = _value(samples, "gearwatch_cdd", **d)
+        health_cdd = _value(samples, "gearwatch_cdd", **h)
         lines.append(
             f"{asset:<12} {revs:>6.0f} {phase:<14} "
             f"{_value(samples, 'gearwatch_residual_variance', **d):>10.3e} "
             f"{_value(samples, 'gearwatch_threshold', **d):>10.3e} "
-            f"{'FAULT' if cdd == 1 else '0':>4}  "
-            f"{_value(samples, 'gearwatch_revolutions_flagged_total', **d):>7.0f}"
+            f"{_decision(cdd):>5}  "
+            f"{_value(samples, 'gearwatch_revolutions_flagged_total', **d):>7.0f}  "
+            f"{_value(samples, 'gearwatch_severity_ratio', **h):>11.2f} "
+            f"{_decision(health_cdd):>5} "
+            f"{_value(samples, 'gearwatch_revolutions_flagged_total', **h):>7.0f}"
         )
     return "\n".join(lines)
 
