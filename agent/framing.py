@@ -37,7 +37,9 @@ __all__ = [
     "Revolutions",
     "cut_by_tacho",
     "cut_revolutions",
+    "edge_level",
     "frame_recording",
+    "revolution_cutoff",
 ]
 
 
@@ -336,8 +338,12 @@ def _constant_speed(framing: Framing) -> tuple[float, float]:
     return framing.fs, framing.rpm
 
 
-def _cutoff(rev_len: float, samples_per_rev: int) -> float:
-    """Cut-off in cycles per input sample for ``rev_len`` input samples per revolution."""
+def revolution_cutoff(rev_len: float, samples_per_rev: int) -> float:
+    """Cut-off in cycles per input sample for ``rev_len`` input samples per revolution.
+
+    `ALIAS_GUARD` times the lower of the input and the output Nyquist, so a
+    streamed revolution is filtered exactly as one cut from a whole recording.
+    """
     return ALIAS_GUARD * min(0.5, 0.5 * samples_per_rev / rev_len)
 
 
@@ -363,7 +369,7 @@ def _cut_constant_speed(
         return _empty(samples_per_rev, signal.size)
     positions = starts[:, None] + fractions[None, :] * rev_len
     block = resample_at(
-        signal, positions, cutoff=_cutoff(rev_len, samples_per_rev), half_width=HALF_WIDTH
+        signal, positions, cutoff=revolution_cutoff(rev_len, samples_per_rev), half_width=HALF_WIDTH
     )
     covered = math.ceil(lo + starts.size * rev_len) - lo
     return Revolutions(block, signal.size - covered)
@@ -374,7 +380,7 @@ def _rising_edges(
 ) -> NDArray[np.float64]:
     """Fractional positions of the rising edges through ``level`` (with re-arm hysteresis)."""
     p5, p95 = (float(v) for v in np.percentile(pulse, [5.0, 95.0]))
-    threshold = _edge_level(level, p5, p95)
+    threshold = edge_level(level, p5, p95)
     rearm = 0.5 * (p5 + threshold) if p5 < threshold else threshold
     event = np.zeros(pulse.size, dtype=np.int8)
     event[pulse < rearm] = -1
@@ -393,7 +399,8 @@ def _rising_edges(
     return edges
 
 
-def _edge_level(level: float | None, p5: float, p95: float) -> float:
+def edge_level(level: float | None, p5: float, p95: float) -> float:
+    """The rising-edge threshold: ``level`` if given, else midway between the percentiles."""
     if level is not None:
         if not math.isfinite(level):
             raise ValueError(f"level must be finite; got {level}")
@@ -421,7 +428,7 @@ def _cut_between(
         resample_at(
             signal,
             start + fractions * length,
-            cutoff=_cutoff(length, samples_per_rev),
+            cutoff=revolution_cutoff(length, samples_per_rev),
             half_width=HALF_WIDTH,
         )
         for start, length in zip(starts.tolist(), lengths.tolist(), strict=True)

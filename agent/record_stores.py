@@ -19,18 +19,25 @@ __all__ = ["MemoryStore", "RecordStore", "encode_revolution", "open_store"]
 
 
 def encode_revolution(
-    samples: bytes, samples_per_rev: int, timestamp_ns: int, speed_rpm: float | None
+    samples: bytes,
+    samples_per_rev: int,
+    timestamp_ns: int,
+    speed_rpm: float | None,
+    *,
+    load: float | None = None,
 ) -> bytes:
     """One revolution as a record: a serialised ``gearwatch.v1.Frame`` without asset or number.
 
     The wire's own encoding, so a record read back needs only its asset and
     sequence set, and a newer agent reading an older buffer reads its fields.
+    ``speed_rpm`` and ``load`` are left unset (absent on the wire) when unknown.
     """
     return ingest_pb2.Frame(
         samples_per_rev=samples_per_rev,
         timestamp_unix_nano=timestamp_ns,
         speed_rpm=speed_rpm,
         samples=samples,
+        load=load,
     ).SerializeToString()
 
 

@@ -1,65 +1,49 @@
-"""Where an agent's revolutions come from: the `Source` contract, the built-ins, the registry.
+"""What an agent's revolutions come from: the `Source` contract, and the simulator and file sources.
 
-A source yields `RevolutionBlock` objects: a 2-D array (one row per revolution) and
-the time each revolution ended. Blocks rather than single revolutions, because
-every step after the source (encoding, batching, the detectors) is vectorised.
-Built in:
+A source yields `RevolutionBlock` objects: a 2-D array (one row per revolution),
+the time each revolution ended, and the operating state when known (shaft
+speed, load). Blocks rather than single revolutions, because every step after
+the source (encoding, batching, the detectors) is vectorised.
 
-``simulator``
-    `gearwatch.agent.simulator.GearboxSimulator`, in real or accelerated time:
-    ``revolutions_per_day`` sets how fast simulated days pass (days advance
-    with the revolutions produced), ``rate`` how many revolutions per second
-    are produced (``max`` for as fast as the server acknowledges).
-``file``
-    Recordings replayed with the same loader and framing as ``gearwatch
-    replay``; ``rate: realtime`` paces at the recording's own speed.
-``tacho``
-    A ``file`` source whose ``tacho_channel`` holds a once-per-revolution
-    pulse, for time-sampled signals (angular resampling between pulses).
-
-Other packages add sources through the ``gearwatch.sources`` entry-point
-group: the entry point's name is the ``source.type`` and it loads a
-`SourceFactory`. ``GEARWATCH_DISABLE_PLUGIN_AUTOLOAD=1`` keeps to the built-ins.
+Sources are plugins (`gearwatch.agent.source_plugins`): the built-in
+``simulator``, ``file``, ``tacho``, ``stdin`` and ``pipe`` are registered
+through the same hook as a third-party package's, and `build_source` builds
+whichever the configuration names. This module holds the contract and the
+classes behind ``simulator`` and ``file``/``tacho``; the byte-stream sources
+are in `gearwatch.agent.streams`.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import importlib.metadata
 import logging
-import os
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 
-from gearwatch.agent.config import ConfigError, FramingConfig, Options, SourceConfig
+from gearwatch.agent.config import FramingConfig, SourceConfig
 
 __all__ = [
-    "AUTOLOAD_ENV",
-    "ENTRY_POINT_GROUP",
-    "SOURCES",
+    "MAX_BLOCK",
     "FileSource",
     "FramedFile",
     "Pacer",
+    "PerRevolution",
+    "ReportingSource",
     "RevolutionBlock",
     "RevolutionGenerator",
     "SimulatorSource",
     "Source",
     "SourceError",
-    "SourceFactory",
-    "available_sources",
     "build_source",
 ]
 
 log = logging.getLogger(__name__)
 
-ENTRY_POINT_GROUP = "gearwatch.sources"
-AUTOLOAD_ENV = "GEARWATCH_DISABLE_PLUGIN_AUTOLOAD"
 MAX_BLOCK = 64
 """Revolutions per block at most, so backpressure reaches the source in small steps."""
 
@@ -68,9 +52,13 @@ class SourceError(RuntimeError):
     """A source cannot produce revolutions (a plugin fails to load, a file cannot be paced)."""
 
 
+PerRevolution = float | NDArray[np.float64] | None
+"""One value for the whole block, one per revolution (shape ``(n,)``), or unknown."""
+
+
 @dataclass(frozen=True)
 class RevolutionBlock:
-    """Consecutive revolutions of one asset.
+    """Consecutive revolutions of one asset, with the operating state when it is known.
 
     Attributes
     ----------
@@ -78,13 +66,18 @@ class RevolutionBlock:
         One row per revolution, in the sensor's unit.
     timestamps : ndarray of float64, shape (n,)
         When each revolution ended, in Unix seconds.
-    speed_rpm : float or None
-        Shaft speed over the block, if known.
+    speed_rpm : float, ndarray of shape (n,), or None
+        Shaft speed (rpm) over the block or of each revolution (from a tacho),
+        ``None`` if unknown. Sent as each frame's ``speed_rpm``.
+    load : float, ndarray of shape (n,), or None
+        Operating load in the plant's unit, for the block or per revolution;
+        sent as each frame's ``load``.
     """
 
     samples: NDArray[np.float64]
     timestamps: NDArray[np.float64]
-    speed_rpm: float | None = None
+    speed_rpm: PerRevolution = None
+    load: PerRevolution = None
 
     def __post_init__(self) -> None:
         if self.samples.ndim != 2 or self.timestamps.shape != (self.samples.shape[0],):
@@ -92,9 +85,31 @@ class RevolutionBlock:
                 f"a block needs samples of shape (n, samples_per_rev) and n timestamps, got "
                 f"{self.samples.shape} and {self.timestamps.shape}"
             )
+        for name in ("speed_rpm", "load"):
+            value = getattr(self, name)
+            if isinstance(value, np.ndarray) and value.shape != self.timestamps.shape:
+                raise ValueError(
+                    f"{name} per revolution needs shape {self.timestamps.shape}, got {value.shape}"
+                )
 
     def __len__(self) -> int:
         return int(self.samples.shape[0])
+
+    def speeds(self) -> list[float | None]:
+        """The speed of each revolution (``None`` where unknown)."""
+        return _each(self.speed_rpm, len(self))
+
+    def loads(self) -> list[float | None]:
+        """The load of each revolution (``None`` where unknown)."""
+        return _each(self.load, len(self))
+
+
+def _each(value: PerRevolution, count: int) -> list[float | None]:
+    if value is None:
+        return [None] * count
+    if isinstance(value, np.ndarray):
+        return [float(v) for v in value]
+    return [float(value)] * count
 
 
 class Source(Protocol):
@@ -110,8 +125,13 @@ class Source(Protocol):
         ...
 
 
-SourceFactory = Callable[[SourceConfig, FramingConfig], Source]
-"""Builds a source from its ``source:`` section and the framing; raises `ConfigError`."""
+@runtime_checkable
+class ReportingSource(Protocol):
+    """A source that has something to tell once it ends (input it could not use)."""
+
+    def problems(self) -> list[str]:
+        """One line per kind of input left out, with its count; empty if none."""
+        ...
 
 
 class Pacer:
@@ -171,20 +191,6 @@ class Pacer:
         stamps = self._start + (self._emitted + np.arange(1, count + 1)) / self.rate
         self._emitted += count
         return stamps
-
-
-def _rate(opts: Options, realtime: float | None, what: str) -> float | None:
-    """``source.rate``: ``max`` (None), ``realtime`` (the given rate), or revolutions per second."""
-    value = opts.raw("rate", "max")
-    if value == "max":
-        return None
-    if value == "realtime":
-        if realtime is None:
-            raise opts.error("rate", f"'max' or a number: realtime needs {what}", value)
-        return realtime
-    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-        raise opts.error("rate", "'realtime', 'max' or revolutions per second > 0", value)
-    return float(value)
 
 
 class RevolutionGenerator(Protocol):
@@ -326,156 +332,12 @@ class FileSource:
                 yield RevolutionBlock(rows, pacer.stamp(rows.shape[0]), framed.speed_rpm)
 
 
-def _simulator_source(config: SourceConfig, framing: FramingConfig) -> Source:
-    from gearwatch.agent.simulator import GearboxModel, GearboxSimulator
-
-    opts = config.reader()
-    rpm = framing.rpm if framing.rpm is not None else 1000.0
-    tunable = {f.name for f in dataclasses.fields(GearboxModel)} - {"samples_per_rev", "rpm"}
-    model_args: dict[str, Any] = {}
-    for key in config.options:
-        if key in tunable:
-            value = opts.raw(key, None)
-            model_args[key] = tuple(value) if isinstance(value, list) else value
-    pacer = Pacer(_rate(opts, rpm / 60.0, "framing.rpm"))
-    source = SimulatorSource(
-        GearboxSimulator(
-            _model(opts, GearboxModel, framing.samples_per_rev, rpm, model_args),
-            seed=opts.integer("seed", 0),
-        ),
-        samples_per_rev=framing.samples_per_rev,
-        speed_rpm=rpm,
-        revolutions_per_day=opts.number("revolutions_per_day", rpm * 60.0 * 24.0),
-        pacer=pacer,
-        start_day=opts.number("start_day", 0.0, zero=True),
-        max_revolutions=opts.optional_integer("max_revolutions", minimum=1),
-    )
-    opts.done()
-    return source
-
-
-def _model(
-    opts: Options, model: Callable[..., Any], spr: int, rpm: float, args: dict[str, Any]
-) -> Any:
-    try:
-        return model(samples_per_rev=spr, rpm=rpm, **args)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{opts.origin}: source: simulator model: {exc}") from None
-
-
-def _file_source(config: SourceConfig, framing: FramingConfig, *, tacho: bool) -> Source:
-    from gearwatch.agent.framing import Framing, frame_recording
-    from gearwatch.agent.recordings import load_recording
-
-    opts = config.reader()
-    raw_paths = opts.raw("paths")
-    if isinstance(raw_paths, str):
-        raw_paths = [raw_paths]
-    if (
-        not isinstance(raw_paths, list)
-        or not raw_paths
-        or not all(isinstance(p, str) and p for p in raw_paths)
-    ):
-        raise opts.error("paths", "a file name or a non-empty list of them", raw_paths)
-    channel = opts.optional_integer("channel")
-    variable = opts.optional_string("variable")
-    tacho_channel = (
-        opts.integer("tacho_channel") if tacho else opts.optional_integer("tacho_channel")
-    )
-    rate: float | str | None = "realtime" if opts.raw("rate", "max") == "realtime" else None
-    if rate is None:
-        rate = _rate(opts, None, "a known speed")
-    opts.done()
-    try:
-        cut = Framing(framing.samples_per_rev, fs=framing.fs, rpm=framing.rpm)
-    except ValueError as exc:
-        raise ConfigError(f"{opts.origin}: framing: {exc}") from None
-
-    def frame(path: Path) -> FramedFile:
-        recording = load_recording(
-            path, channel=channel, variable=variable, tacho_channel=tacho_channel
-        )
-        revolutions = frame_recording(recording, cut)
-        if revolutions.dropped_samples:
-            log.info("%s: %d samples outside whole revolutions", path, revolutions.dropped_samples)
-        per_second: float | None = None
-        fs = framing.fs if framing.fs is not None else recording.fs
-        if framing.rpm is not None and recording.tacho is None:
-            per_second = framing.rpm / 60.0
-        elif fs is not None and len(revolutions):
-            used = recording.samples.shape[0] - revolutions.dropped_samples
-            per_second = len(revolutions) * fs / max(used, 1)
-        speed = framing.rpm if recording.tacho is None else None
-        return FramedFile(revolutions.block, per_second, speed)
-
-    return FileSource(
-        [Path(p) for p in raw_paths],
-        samples_per_rev=framing.samples_per_rev,
-        frame=frame,
-        rate=rate,
-    )
-
-
-def _plain_file_source(config: SourceConfig, framing: FramingConfig) -> Source:
-    return _file_source(config, framing, tacho=False)
-
-
-def _tacho_source(config: SourceConfig, framing: FramingConfig) -> Source:
-    return _file_source(config, framing, tacho=True)
-
-
-SOURCES: dict[str, SourceFactory] = {
-    "simulator": _simulator_source,
-    "file": _plain_file_source,
-    "tacho": _tacho_source,
-}
-"""The built-in sources by ``source.type``; an application may register more here."""
-
-
-def _entry_point_factory(entry: importlib.metadata.EntryPoint) -> SourceFactory:
-    def factory(config: SourceConfig, framing: FramingConfig) -> Source:
-        try:
-            loaded = entry.load()
-        except Exception as exc:
-            raise SourceError(f"source plugin {entry.name} ({entry.value}): {exc}") from exc
-        if not callable(loaded):
-            raise SourceError(f"source plugin {entry.name} ({entry.value}) is not callable")
-        source: Source = loaded(config, framing)
-        return source
-
-    return factory
-
-
-def available_sources() -> dict[str, SourceFactory]:
-    """The built-in sources and, unless disabled, those of the ``gearwatch.sources`` group.
-
-    A plugin is imported only when its source is built, so a broken plugin
-    breaks only the agents that use it. A plugin cannot replace a built-in.
-    """
-    found = dict(SOURCES)
-    if os.environ.get(AUTOLOAD_ENV):
-        return found
-    for entry in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
-        if entry.name in found:
-            log.warning("source plugin %s (%s) ignored: the name is taken", entry.name, entry.value)
-            continue
-        found[entry.name] = _entry_point_factory(entry)
-    return found
-
-
 def build_source(config: SourceConfig, framing: FramingConfig) -> Source:
-    """Build the configured source; `ConfigError` names the file and key if it cannot be."""
-    factories = available_sources()
-    factory = factories.get(config.type)
-    if factory is None:
-        raise ConfigError(
-            f"{config.origin}: source.type: expected one of {', '.join(sorted(factories))}, "
-            f"got {config.type!r}"
-        )
-    source = factory(config, framing)
-    if source.samples_per_rev != framing.samples_per_rev:
-        raise ConfigError(
-            f"{config.origin}: source {config.type} gives {source.samples_per_rev} samples per "
-            f"revolution, framing.samples_per_rev is {framing.samples_per_rev}"
-        )
-    return source
+    """Build the configured source from the installed source plugins (built-ins included).
+
+    `ConfigError` names the file and the key if it cannot be built; see
+    `gearwatch.agent.source_plugins.SourceHost` for the plugins.
+    """
+    from gearwatch.agent.source_plugins.host import build_source as build
+
+    return build(config, framing)

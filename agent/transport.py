@@ -271,9 +271,10 @@ class StreamClient:
             for block in blocks:
                 raw = np.ascontiguousarray(block.samples, dtype="<f4")
                 stamps = np.rint(np.asarray(block.timestamps) * 1e9).astype(np.int64)
-                for row, stamp in zip(raw, stamps, strict=True):
+                states = zip(block.speeds(), block.loads(), strict=True)
+                for row, stamp, (speed, load) in zip(raw, stamps, states, strict=True):
                     record = encode_revolution(
-                        row.tobytes(), row.shape[0], int(stamp), block.speed_rpm
+                        row.tobytes(), row.shape[0], int(stamp), speed, load=load
                     )
                     if not self._buffer.put(record, self._stopping):
                         return

@@ -5,6 +5,11 @@ Everything can come from a YAML file (``--config``, see
 
     gearwatch-agent --server localhost:50051 --asset gb1 --source file \
         --samples-per-rev 1200 --fs 20000 --rpm 1000 --rate max run1.npy run2.npy
+    daq-tool | gearwatch-agent --server localhost:50051 --asset gb1 --source stdin \
+        --samples-per-rev 1200
+
+Sources: simulator, file, tacho, stdin, pipe, and those of installed plugins
+(``gearwatch plugins`` lists them; docs/acquisition.md gives command lines).
 
 Exit status: 0 once every revolution is acknowledged; 1 if the server rejected
 some (the reasons and counts are printed); 2 for a configuration error; 3 if
@@ -36,7 +41,8 @@ from gearwatch.agent.config import (
 from gearwatch.agent.credentials import add_security_arguments, load_security, security_overrides
 from gearwatch.agent.disk_buffer import DiskBufferError
 from gearwatch.agent.record_stores import open_store
-from gearwatch.agent.sources import build_source
+from gearwatch.agent.source_plugins import build_source
+from gearwatch.agent.sources import ReportingSource, Source
 from gearwatch.agent.transport import (
     ServerUnreachableError,
     StreamClient,
@@ -88,15 +94,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--asset", metavar="ID", help="the asset id")
     parser.add_argument("--agent-id", metavar="NAME", help="names this agent in server logs")
     parser.add_argument(
-        "--source", metavar="TYPE", help="simulator, file, tacho, or a plugin's source"
+        "--source",
+        metavar="TYPE",
+        help="simulator, file, tacho, stdin, pipe, or a plugin's source (gearwatch plugins)",
     )
     framing = parser.add_argument_group("framing")
     framing.add_argument("--samples-per-rev", type=int, metavar="N", help="default 1200")
     framing.add_argument("--fs", type=float, metavar="HZ", help="sampling rate of the files")
     framing.add_argument("--rpm", type=float, metavar="RPM", help="constant shaft speed")
-    files = parser.add_argument_group("file and tacho sources")
+    files = parser.add_argument_group("file, tacho, stdin and pipe sources")
     files.add_argument("--channel", type=int, metavar="C", help="0-based vibration channel")
     files.add_argument("--tacho-channel", type=int, metavar="C", help="0-based pulse channel")
+    files.add_argument(
+        "--channels", type=int, metavar="N", help="stdin, pipe: interleaved float32 channels (1)"
+    )
+    files.add_argument(
+        "--path", metavar="PATH", help="pipe: a named pipe to read or a UNIX socket to connect to"
+    )
+    files.add_argument(
+        "--tacho-level", type=float, metavar="V", help="stdin, pipe: the pulse's edge level"
+    )
     files.add_argument("--variable", metavar="NAME", help="array in a .mat file")
     files.add_argument(
         "--rate",
@@ -151,6 +168,9 @@ def _overrides(args: argparse.Namespace, base: Any) -> dict[str, Any]:
         "framing.rpm": args.rpm,
         "source.channel": args.channel,
         "source.tacho_channel": args.tacho_channel,
+        "source.channels": args.channels,
+        "source.path": args.path,
+        "source.tacho_level": args.tacho_level,
         "source.variable": args.variable,
         "source.rate": args.rate,
         "source.paths": [str(f) for f in args.files] or None,
@@ -202,7 +222,10 @@ def _signals(client: StreamClient) -> Iterator[None]:
             signal.signal(signum, handler)
 
 
-def _report(config: AgentConfig, result: TransportResult) -> int:
+def _report(config: AgentConfig, source: Source, result: TransportResult) -> int:
+    if isinstance(source, ReportingSource):
+        for line in source.problems():
+            print(f"{_PROG}: {line}", file=sys.stderr)
     print(
         f"{config.asset}: {result.sent} revolutions sent, {result.acknowledged} acknowledged, "
         f"{result.rejected_total} rejected ({result.resent} resent, "
@@ -267,7 +290,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if store is not None:
             store.close()
-    return _report(config, result)
+    return _report(config, source, result)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

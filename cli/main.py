@@ -18,6 +18,7 @@ from gearwatch.cli import (
     certs,
     demo,
     evaluate,
+    inspect,
     plugins,
     replay,
     server,
@@ -27,7 +28,7 @@ from gearwatch.cli import (
 
 __all__ = ["build_parser", "main"]
 
-_COMMANDS = (demo, simulate, replay, evaluate, plugins, server, agent, admin, certs, soak)
+_COMMANDS = (demo, simulate, replay, evaluate, plugins, server, agent, admin, inspect, certs, soak)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,10 +1,13 @@
-"""``gearwatch plugins``: the installed detectors, where each comes from, and what was skipped.
+"""``gearwatch plugins``: installed detectors and sources, where each comes from, what was skipped.
 
-The detectors come first, one line each (name, source, description). Plugins
-that were skipped follow under ``broken plugins (skipped):`` with the reason,
-and the names blocked by ``GEARWATCH_DISABLE_PLUGINS`` under ``disabled``.
-The exit status is 1 when a plugin is broken, so a deployment check fails on
-it, although the server starts with the others.
+Two sections, ``detectors:`` and ``sources:`` (the agent's ``source.type``
+values), one line each: name, origin (``built-in`` or ``entry point
+<dist>==<version>``), description. Plugins that were skipped follow under
+``broken plugins (skipped):`` with the reason (a plugin skipped by both the
+server's and the agent's host is listed once), and the names blocked by
+``GEARWATCH_DISABLE_PLUGINS`` under ``disabled``. The exit status is 1 when
+a plugin is broken, so a deployment check fails on it, although the server
+and the agent start with the others.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from gearwatch.agent.source_plugins import SourceHost
 from gearwatch.server.plugin_host import DISABLE_ENV, PluginHost
 
 __all__ = ["register"]
@@ -20,7 +24,8 @@ __all__ = ["register"]
 def register(subparsers: Any) -> None:
     """Add the ``plugins`` subcommand to the ``gearwatch`` parser."""
     p = subparsers.add_parser(
-        "plugins", help="list installed detectors and their source (exit 1 if a plugin is broken)"
+        "plugins",
+        help="list installed detectors and sources, and their origin (exit 1 if one is broken)",
     )
     p.set_defaults(func=_run)
 
@@ -31,17 +36,42 @@ def _table(rows: list[tuple[str, str, str]], indent: str = "") -> None:
         print(f"{indent}{name:<{widths[0]}}  {source:<{widths[1]}}  {text}".rstrip())
 
 
-def _run(args: argparse.Namespace) -> int:
-    host = PluginHost()
-    registrations = host.registrations()
-    if registrations:
-        _table([(r.name, r.source, r.description) for r in registrations])
+def _section(title: str, rows: list[tuple[str, str, str]], empty: str) -> None:
+    print(f"{title}:")
+    if rows:
+        _table(rows)
     else:
-        print("no detectors installed")
-    broken = host.broken()
+        print(f"  {empty}")
+
+
+def _broken(detectors: PluginHost, sources: SourceHost) -> list[tuple[str, str, str]]:
+    """Both hosts' skipped plugins; one that both skipped (an import error) once."""
+    rows = [(b.name, b.source, b.reason) for b in detectors.broken()]
+    seen = {(name, origin) for name, origin, _ in rows}
+    rows += [
+        (b.name, b.origin, b.reason) for b in sources.broken() if (b.name, b.origin) not in seen
+    ]
+    return rows
+
+
+def _run(args: argparse.Namespace) -> int:
+    detectors, sources = PluginHost(), SourceHost()
+    _section(
+        "detectors",
+        [(r.name, r.source, r.description) for r in detectors.registrations()],
+        "no detectors installed",
+    )
+    print()
+    _section(
+        "sources",
+        [(r.name, r.origin, r.description) for r in sources.registrations()],
+        "no sources installed",
+    )
+    broken = _broken(detectors, sources)
     if broken:
         print("\nbroken plugins (skipped):")
-        _table([(b.name, b.source, b.reason) for b in broken], indent="  ")
-    if host.disabled():
-        print(f"\ndisabled ({DISABLE_ENV}): {', '.join(host.disabled())}")
+        _table(broken, indent="  ")
+    disabled = sorted(set(detectors.disabled()) | set(sources.disabled()))
+    if disabled:
+        print(f"\ndisabled ({DISABLE_ENV}): {', '.join(disabled)}")
     return 1 if broken else 0

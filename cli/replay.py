@@ -4,9 +4,19 @@ Both take the same inputs (files, framing, detectors, learning length). replay
 writes one row per revolution and detector (JSON Lines or CSV) and can draw
 the paper's figures; compare prints the per-file flagged-fraction table.
 
+Baselines: ``--baseline-out FILE`` saves the pipeline's state after the last
+recording (refused while a detector is still learning), ``--baseline FILE``
+starts from such a file instead of learning, so every revolution is scored:
+learn on one recording, monitor others. The baseline must fit: the same
+detectors with the same plugin, parameters, threshold policy and learning
+length, and the same revolution length (``--samples-per-rev`` and the learning
+length default to the baseline's); a misfit is refused naming what differs.
+
 Bad input: an unreadable file is reported on stderr with its name and the
 problem and skipped (``--stop-on-error`` stops instead); the exit status is 1
-if any file was skipped, 2 for a usage or configuration error, 0 otherwise.
+if any file was skipped or the baseline could not be saved because a detector
+is still learning, 2 for a usage or configuration error (a damaged or unfitting
+baseline among them), 0 otherwise.
 """
 
 from __future__ import annotations
@@ -15,16 +25,19 @@ import argparse
 import sys
 from collections.abc import Iterator, Mapping
 from contextlib import ExitStack
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any
 
 from gearwatch.agent.framing import Framing
 from gearwatch.common.config_file import load_yaml
+from gearwatch.offline.baseline_file import read_baseline, replay_baseline, write_baseline
 from gearwatch.offline.compare import compare_rows, format_table
+from gearwatch.offline.inspect import EvidenceCollector
 from gearwatch.offline.replay import FileReport, ReplayError, ReplayRow, ReplaySummary, replay
 from gearwatch.offline.replay_output import FORMATS, write_rows
 from gearwatch.offline.replay_plot import PlotUnavailableError, plot_replay
+from gearwatch.server.baseline import Baseline, BaselineError
 from gearwatch.server.pipeline_config import (
     COMPARE_PIPELINE,
     DEFAULT_PIPELINE,
@@ -57,7 +70,7 @@ def _add_inputs(p: argparse.ArgumentParser) -> None:
         "--samples-per-rev",
         type=int,
         metavar="N",
-        help="samples per revolution (default 1200, or the config's framing)",
+        help="samples per revolution (default 1200, or the config's framing, or the baseline's)",
     )
     p.add_argument(
         "--fs",
@@ -79,7 +92,7 @@ def _add_inputs(p: argparse.ArgumentParser) -> None:
         "--learn-revolutions",
         type=int,
         metavar="N",
-        help="healthy revolutions to learn on (default 50)",
+        help="healthy revolutions to learn on (default 50, or the baseline's)",
     )
     p.add_argument(
         "--config",
@@ -87,7 +100,26 @@ def _add_inputs(p: argparse.ArgumentParser) -> None:
         metavar="YAML",
         help="pipeline file: learn_revolutions, detectors, framing",
     )
+    p.add_argument(
+        "--baseline",
+        type=Path,
+        metavar="FILE",
+        help="start from this baseline instead of learning: every revolution is scored",
+    )
+    p.add_argument(
+        "--baseline-out",
+        type=Path,
+        metavar="FILE",
+        help="save the learned state after the last recording (atomically)",
+    )
     p.add_argument("--plot", type=Path, metavar="PNG", help="draw σ_r², S_d and C_dd to PNG")
+    p.add_argument(
+        "--inspect",
+        type=Path,
+        metavar="DIR",
+        help="write the evidence of flagged revolutions and its plots to DIR "
+        "(as `gearwatch inspect` does for a server; docs/diagnostics.md)",
+    )
     p.add_argument(
         "--stop-on-error",
         action="store_true",
@@ -144,14 +176,16 @@ def _config_file(path: Path | None) -> Mapping[str, Any]:
     return data
 
 
-def _framing(args: argparse.Namespace, config: Mapping[str, Any], where: str) -> Framing:
+def _framing(
+    args: argparse.Namespace, config: Mapping[str, Any], where: str, default_spr: int = 1200
+) -> Framing:
     section = config.get("framing") or {}
     if not isinstance(section, Mapping):
         raise ConfigError(f"{where}: framing: expected a mapping")
     unknown = set(section) - {"samples_per_rev", "fs", "rpm"}
     if unknown:
         raise ConfigError(f"{where}: framing: unknown keys {sorted(unknown)}")
-    spr = args.samples_per_rev or section.get("samples_per_rev", 1200)
+    spr = args.samples_per_rev or section.get("samples_per_rev", default_spr)
     fs = args.fs if args.fs is not None else section.get("fs")
     rpm = args.rpm if args.rpm is not None else section.get("rpm")
     try:
@@ -194,27 +228,95 @@ def _progress(quiet: bool) -> Any:
     return report
 
 
-def _rows(
-    args: argparse.Namespace, default: PipelineConfig, summary: ReplaySummary
-) -> Iterator[ReplayRow]:
+@dataclass(frozen=True)
+class _Inputs:
+    """What a replay or compare runs with, read from the arguments and the config file."""
+
+    framing: Framing
+    pipeline: PipelineConfig
+    host: PluginHost
+    baseline: Baseline | None
+    evidence: EvidenceCollector | None = None
+
+
+def _inputs(args: argparse.Namespace, default: PipelineConfig) -> _Inputs:
+    """Framing, pipeline and baseline; what the user leaves out comes from the baseline."""
     where = str(args.config) if args.config else "--config"
     config = _config_file(args.config)
-    framing = _framing(args, config, where)
+    baseline = None if args.baseline is None else read_baseline(args.baseline)
+    framing = _framing(args, config, where, 1200 if baseline is None else baseline.samples_per_rev)
     pipeline = _pipeline(args, config, where, default)
+    if (
+        baseline is not None
+        and args.learn_revolutions is None
+        and "learn_revolutions" not in config
+    ):
+        pipeline = replace(pipeline, learn_revolutions=baseline.state.learn_revolutions)
     host = PluginHost()
     for spec in pipeline.detectors:  # fail on a bad name or parameter before reading data
         host.create(spec.plugin, spec.params)
-    return replay(
+    evidence = None if args.inspect is None else EvidenceCollector("replay")
+    return _Inputs(framing, pipeline, host, baseline, evidence)
+
+
+def _rows(args: argparse.Namespace, inputs: _Inputs, summary: ReplaySummary) -> Iterator[ReplayRow]:
+    """The replay's rows; a baseline is restored (or refused) before this returns."""
+    if inputs.baseline is not None and not args.quiet:
+        print(f"gearwatch: baseline {args.baseline}: {inputs.baseline.describe()}", file=sys.stderr)
+    rows = replay(
         args.files,
-        framing=framing,
-        pipeline=pipeline,
-        host=host,
+        framing=inputs.framing,
+        pipeline=inputs.pipeline,
+        host=inputs.host,
         summary=summary,
         channel=args.channel,
         variable=args.variable,
         stop_on_error=args.stop_on_error,
         progress=_progress(args.quiet),
+        baseline=inputs.baseline,
+        baseline_name=str(args.baseline),
+        observe=inputs.evidence,
     )
+    _report_restored(summary)
+    return rows
+
+
+def _report_restored(summary: ReplaySummary) -> None:
+    """Say what the baseline could not give (detectors it has that are not run, versions)."""
+    restored = summary.restored
+    if restored is None:
+        return
+    if restored.ignored:
+        print(
+            f"gearwatch: baseline detectors not run here (ignored): {', '.join(restored.ignored)}",
+            file=sys.stderr,
+        )
+    for note in restored.notes:
+        print(f"gearwatch: baseline: {note}", file=sys.stderr)
+
+
+def _save_baseline(args: argparse.Namespace, inputs: _Inputs, summary: ReplaySummary) -> None:
+    """Write ``--baseline-out``; a still-learning pipeline is a `ReplayError` (exit 1)."""
+    path: Path | None = args.baseline_out
+    if path is None:
+        return
+    try:
+        baseline = replay_baseline(summary, inputs.host, inputs.framing.samples_per_rev)
+    except BaselineError as exc:
+        raise ReplayError(f"{path}: baseline not written: {exc}") from None
+    write_baseline(path, baseline)
+    if not args.quiet:
+        print(f"gearwatch: baseline written to {path}: {baseline.describe()}", file=sys.stderr)
+
+
+def _write_inspection(args: argparse.Namespace, inputs: _Inputs) -> None:
+    """``--inspect DIR``: the evidence kept over the replay, and its plots."""
+    if inputs.evidence is None:
+        return
+    written = inputs.evidence.write(args.inspect, title=f"gearwatch {args.command}")
+    if not args.quiet:
+        names = ", ".join(p.name for p in written)
+        print(f"gearwatch: inspection written to {args.inspect}: {names}", file=sys.stderr)
 
 
 def _finish(summary: ReplaySummary, rows: list[ReplayRow], plot: Path | None) -> int:
@@ -229,7 +331,7 @@ def _finish(summary: ReplaySummary, rows: list[ReplayRow], plot: Path | None) ->
 def _guarded(run: Any, args: argparse.Namespace) -> int:
     try:
         return int(run(args))
-    except (ConfigError, PluginError, PlotUnavailableError) as exc:
+    except (ConfigError, PluginError, PlotUnavailableError, BaselineError) as exc:
         print(f"gearwatch {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except ReplayError as exc:
@@ -257,20 +359,27 @@ def _replay(args: argparse.Namespace) -> int:
                 kept.append(row)
             yield row
 
+    inputs = _inputs(args, DEFAULT_PIPELINE)
+    rows = _rows(args, inputs, summary)  # a baseline that does not fit stops here, --out untouched
     with ExitStack() as stack:
         out = _open_out(stack, args.out)
-        write_rows(keep(_rows(args, DEFAULT_PIPELINE, summary)), out, fmt)
+        write_rows(keep(rows), out, fmt)
+    _save_baseline(args, inputs, summary)
+    _write_inspection(args, inputs)
     return _finish(summary, kept, args.plot)
 
 
 def _compare(args: argparse.Namespace) -> int:
     summary = ReplaySummary()
-    rows = list(_rows(args, COMPARE_PIPELINE, summary))
+    inputs = _inputs(args, COMPARE_PIPELINE)
+    rows = list(_rows(args, inputs, summary))
     table = format_table(compare_rows(rows, alarm_fraction=args.alarm_fraction))
     print(table)
     if args.out is not None:
         with ExitStack() as stack:
             _open_out(stack, args.out).write(table + "\n")
+    _save_baseline(args, inputs, summary)
+    _write_inspection(args, inputs)
     return _finish(summary, rows, args.plot)
 
 

@@ -34,6 +34,16 @@ source:
 #   tacho_channel: 1      # 0-based once-per-revolution pulse column (tacho framing)
 #   rate: realtime        # pace at the shaft speed; `max` as fast as acknowledged
 
+# Or any program's stream: interleaved little-endian float32 frames (docs/acquisition.md).
+# source:
+#   type: stdin           # or `pipe`, with path: a named pipe to read or a UNIX socket
+#   path: /run/gearwatch/daq.fifo   # (pipe only)
+#   channels: 2           # values per sampling instant
+#   channel: 0            # 0-based vibration channel
+#   tacho_channel: 1      # 0-based pulse channel (needs framing.fs); omit for encoder-
+#                         # clocked samples (every samples_per_rev one revolution)
+#   tacho_level: 2.5      # the pulse's rising-edge level (default: from its first 2 s)
+
 # How revolutions are cut. Angular data needs only samples_per_rev; time-sampled
 # data also its rate fs (Hz) and either a constant rpm or a tacho channel.
 framing:

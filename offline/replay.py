@@ -8,6 +8,12 @@ period. Rows come out per revolution and detector, in revolution order.
 A file that cannot be read is reported with its name and problem and skipped
 (or, with ``stop_on_error``, ends the replay); everything already computed is
 kept. A file shorter than one revolution contributes nothing and is counted.
+
+Started from a baseline (`gearwatch.server.baseline`), the pipeline learns
+nothing: every revolution is scored against the baseline's S_d, and the life
+revolution count continues the baseline's, so replaying A then B from A's
+baseline scores B exactly as one replay of A and B does. ``summary.pipeline``
+is the pipeline as the replay left it, which ``--baseline-out`` saves.
 """
 
 from __future__ import annotations
@@ -17,14 +23,32 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from gearwatch.agent.framing import Framing, frame_recording
 from gearwatch.agent.recordings import RecordingError, load_recording
 from gearwatch.plugins.detector import Phase
+from gearwatch.server.baseline import Baseline, Restored, restore_baseline
 from gearwatch.server.pipeline import AssetPipeline, Scored
 from gearwatch.server.pipeline_config import PipelineConfig
 from gearwatch.server.plugin_host import PluginHost
 
-__all__ = ["FileReport", "ReplayError", "ReplayRow", "ReplaySummary", "replay"]
+__all__ = [
+    "OBSERVED_BLOCK",
+    "FileReport",
+    "Observer",
+    "ReplayError",
+    "ReplayRow",
+    "ReplaySummary",
+    "replay",
+]
+
+
+Observer = Callable[[AssetPipeline, list[Scored]], None]
+"""Sees each pipeline call of a replay: the pipeline and what it scored."""
+
+OBSERVED_BLOCK = 16
+"""Revolutions per pipeline call when a replay is observed (one agent message's worth)."""
 
 
 class ReplayError(RuntimeError):
@@ -44,6 +68,8 @@ class ReplayRow:
     threshold: float
     cdd: int
     extras: Mapping[str, float] = field(default_factory=dict)
+    bin: str | None = None
+    """The operating bin whose baseline judged the row (None: the detector has no bins)."""
 
 
 @dataclass
@@ -68,6 +94,12 @@ class ReplaySummary:
     detector_errors: dict[str, str] = field(default_factory=dict)
     sensor_faults: dict[str, int] = field(default_factory=dict)
     """Revolutions kept from the detectors, per `gearwatch.server.sensor_faults.SensorFault`."""
+    started_from: Baseline | None = None
+    """The baseline the replay started from (nothing was learned), if any."""
+    restored: Restored | None = None
+    """What restoring ``started_from`` did: detectors given it, ignored ones, notes."""
+    pipeline: AssetPipeline | None = None
+    """The pipeline as the replay left it (its state is what ``--baseline-out`` saves)."""
 
     @property
     def failed_files(self) -> list[FileReport]:
@@ -118,6 +150,7 @@ class _RowMaker:
                     threshold=result.threshold,
                     cdd=result.cdd,
                     extras=result.extras,
+                    bin=s.bin,
                 )
                 keyed.append((life, order, row))
         keyed.sort(key=lambda k: (k[0], k[1]))
@@ -135,19 +168,72 @@ def replay(
     variable: str | None = None,
     stop_on_error: bool = False,
     progress: Progress | None = None,
+    baseline: Baseline | None = None,
+    baseline_name: str = "the baseline",
+    observe: Observer | None = None,
 ) -> Iterator[ReplayRow]:
-    """Replay ``files`` in order; yields rows as they are scored, fills ``summary``.
+    """Replay ``files`` in order; the rows come as they are scored, ``summary`` is filled.
+
+    ``baseline``, if given, is restored at once, before any file is read and
+    before this returns (``baseline_name`` names it in errors): nothing is
+    learned, every revolution is scored. ``observe``, if given, sees every
+    pipeline call (`gearwatch.offline.inspect.EvidenceCollector` keeps the
+    evidence of flagged revolutions, as the server does); files are then fed
+    in blocks of `OBSERVED_BLOCK` revolutions, as an agent sends them, so the
+    evidence follows the recording instead of showing each file's end (the
+    detectors' results do not depend on how the revolutions are cut).
 
     Raises
     ------
     ReplayError
-        After the last file, if the recordings held fewer revolutions than the
-        learning period (nothing could be monitored), or at the first unreadable
-        file when ``stop_on_error`` is set.
+        While iterating: after the last file, if the recordings held fewer
+        revolutions than the learning period (nothing could be monitored), or
+        at the first unreadable file when ``stop_on_error`` is set.
+    gearwatch.server.baseline.BaselineError
+        At the call, if ``baseline`` does not fit the pipeline or the
+        framing's revolution length.
     """
     asset = AssetPipeline("replay", pipeline, host)
-    maker = _RowMaker()
+    if baseline is not None:
+        summary.restored = restore_baseline(
+            baseline,
+            asset,
+            host.registrations(),
+            where=baseline_name,
+            samples_per_rev=framing.samples_per_rev,
+        )
+        summary.started_from = baseline
+    summary.pipeline = asset
     summary.learn_revolutions = pipeline.learn_revolutions
+    return _replayed(
+        files,
+        asset,
+        framing=framing,
+        summary=summary,
+        channel=channel,
+        variable=variable,
+        stop_on_error=stop_on_error,
+        progress=progress,
+        observe=observe,
+    )
+
+
+def _replayed(
+    files: Sequence[Path],
+    asset: AssetPipeline,
+    *,
+    framing: Framing,
+    summary: ReplaySummary,
+    channel: int | None,
+    variable: str | None,
+    stop_on_error: bool,
+    progress: Progress | None,
+    observe: Observer | None = None,
+) -> Iterator[ReplayRow]:
+    """The rows of `replay`, file by file, from ``asset`` as it is (new or restored)."""
+    pipeline = asset.config
+    start = asset.revolutions
+    maker = _RowMaker()
     for index, path in enumerate(files, start=1):
         report = FileReport(file=str(path))
         summary.files.append(report)
@@ -165,14 +251,22 @@ def replay(
         report.dropped_samples = revolutions.dropped_samples
         if report.revolutions:
             maker.add_file(asset.revolutions, report.file)
-            yield from maker.rows(asset.process(revolutions.block))
-            _count_faults(asset, report, summary)
+            speed = framing.rpm if recording.tacho is None else None  # what an agent sends
+            step = report.revolutions if observe is None else OBSERVED_BLOCK
+            for first in range(0, report.revolutions, step):
+                block = revolutions.block[first : first + step]
+                rpm = None if speed is None else np.full(block.shape[0], float(speed))
+                scored = asset.process(block, speed_rpm=rpm)
+                if observe is not None:
+                    observe(asset, scored)
+                yield from maker.rows(scored)
+                _count_faults(asset, report, summary)
         if progress:
             progress(index, len(files), report)
-    summary.revolutions = asset.revolutions
+    summary.revolutions = asset.revolutions - start
     summary.detector_errors = {s.name: s.last_error for s in asset.slots if s.last_error}
     faulty = sum(summary.sensor_faults.values())
-    if asset.revolutions - faulty < pipeline.learn_revolutions:
+    if summary.started_from is None and asset.revolutions - faulty < pipeline.learn_revolutions:
         kept_out = f" ({faulty} kept out for sensor faults)" if faulty else ""
         raise ReplayError(
             f"the learning period is {pipeline.learn_revolutions} revolutions but the "

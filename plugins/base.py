@@ -12,6 +12,16 @@ parameters it was learned with) lives here once, so built-in and third-party
 detectors behave alike. The detector never sees its threshold policy.
 Using these classes is optional: the contract is
 `gearwatch.plugins.detector.Detector`.
+
+One more method is optional, for diagnostics: `~ThresholdedDetector.evidence`
+returns JSON data describing the detector's current state (for a TSA
+detector: the TSA, its residual and difference signals, the order spectrum
+and the orders it names, the latest indicator values), which the server keeps
+for flagged revolutions and ``gearwatch inspect`` plots
+(``docs/diagnostics.md``). The default returns ``None``: the server then
+records only the score, S_d and severity of the flagged revolution. A
+detector implementing the protocol directly may define it too; the server
+looks for the method.
 """
 
 from __future__ import annotations
@@ -297,6 +307,22 @@ class ThresholdedDetector(abc.ABC):
     @abc.abstractmethod
     def restore_model(self, state: Mapping[str, Any]) -> None:
         """Restore `model_state` output; raise `StateError` if it does not fit."""
+
+    def evidence(self) -> Mapping[str, Any] | None:
+        """What an analyst needs to read the current state when the detector alarms; none here.
+
+        Optional. The server calls it after a block in which the detector
+        flagged a revolution (at most once per asset and detector every few
+        hundred revolutions), so it describes the state after the block's
+        last revolution and must not change it. Return a mapping of JSON data
+        (str keys; lists, str, int, float, bool, None; numpy arrays and
+        scalars are accepted; NaN becomes null), tens of kilobytes at most: the
+        server keeps at most 512 KiB encoded per record and drops a larger
+        payload (the record then keeps only the score). A ``kind`` key names
+        the layout; ``"tsa"``, the layout of the gear detectors'
+        ``IndicatorStream.evidence``, is what ``gearwatch inspect`` plots.
+        """
+        return None
 
     def severity_block(
         self, scores: NDArray[np.float64], cdd: NDArray[np.int8]

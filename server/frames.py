@@ -4,7 +4,8 @@ Every frame is checked before it can touch detector state: its byte count, its
 revolution length against the asset's established one, every sample finite,
 its sequence number above the last one seen or committed (and storable), its
 timestamp neither before 2000 nor ahead of the server's clock by more than the
-agent-silent alert's window, and its speed, if given, positive. A frame that
+agent-silent alert's window, its speed, if given, positive, and its load, if
+given, finite (a NaN load is ``NON_FINITE``, like a NaN speed). A frame that
 fails is turned into a `Rejection` with a `RejectReason` (the ``reason`` label
 of ``gearwatch_frames_rejected_total``); the stream goes on. What passes
 becomes a `ValidFrame` for the `FrameSink`, which runs the detectors and
@@ -119,6 +120,8 @@ class ValidFrame:
         Shaft speed in rpm, ``None`` if the agent does not know it.
     samples : ndarray of float64, shape (samples_per_rev,)
         The revolution, read-only (detectors must not modify their input).
+    load : float or None
+        The operating load in the plant's unit for the asset, ``None`` if unknown.
     """
 
     asset: str
@@ -126,6 +129,7 @@ class ValidFrame:
     timestamp: float
     speed_rpm: float | None
     samples: NDArray[np.float64]
+    load: float | None = None
 
 
 @dataclass(frozen=True)
@@ -309,8 +313,9 @@ def decode_frame(
     -------
     ValidFrame or Rejection
         Checks run from the cheapest to the dearest, and the first failure wins;
-        the range checks of sequence, timestamp and speed come last, so a frame
-        that an older server rejected keeps the reason it had.
+        the range checks of sequence, timestamp and speed come after them, and
+        the load's finiteness (the newest field) last, so a frame that an older
+        server rejected keeps the reason it had.
     """
 
     def reject(reason: RejectReason, message: str) -> Rejection:
@@ -354,6 +359,11 @@ def decode_frame(
     problem = _header_problem(frame, time.time() if now is None else now)
     if problem is not None:
         return reject(*problem)
+    load: float | None = None
+    if frame.HasField("load"):  # checked last: it came last, so older reasons stand
+        load = frame.load
+        if not math.isfinite(load):
+            return reject(RejectReason.NON_FINITE, f"load is {load}")
     samples = raw.astype(np.float64)
     samples.flags.writeable = False
     return ValidFrame(
@@ -362,6 +372,7 @@ def decode_frame(
         timestamp=frame.timestamp_unix_nano / 1e9,
         speed_rpm=speed,
         samples=samples,
+        load=load,
     )
 
 

@@ -35,6 +35,7 @@ from grpc_health.v1.health import HealthServicer
 
 from gearwatch.common.ids import check_asset_id
 from gearwatch.common.wire import ASSET_METADATA_KEY
+from gearwatch.server.baseline import BaselineError
 from gearwatch.server.frames import (
     PROTOCOL_VERSION,
     FrameSink,
@@ -56,6 +57,7 @@ __all__ = [
     "AssetNotFoundError",
     "AssetStatusData",
     "DetectorStatusData",
+    "FailedPreconditionError",
     "IngestServicer",
     "PermissionDeniedError",
     "ShuttingDownError",
@@ -107,6 +109,10 @@ class AssetNotFoundError(LookupError):
     """An admin call names an asset the server does not know."""
 
 
+class FailedPreconditionError(Exception):
+    """An admin call the asset is not ready for (the message says why and what to do)."""
+
+
 class UnauthenticatedError(Exception):
     """The caller presented no credential the server accepts (``gearwatch.server.auth``)."""
 
@@ -146,8 +152,20 @@ class AdminHandler(Protocol):
         """Forget ``asset``'s baseline and learn anew; ``False`` if the asset is unknown."""
         ...
 
+    def import_baseline(self, asset: str, baseline: bytes) -> Sequence[str]:
+        """Put a baseline file's bytes under ``asset``; the detectors that took it.
+
+        Raises `AssetNotFoundError`, `FailedPreconditionError`, or
+        ``gearwatch.server.baseline.BaselineError`` (a bad or unfitting file).
+        """
+        ...
+
     def status(self) -> list[AssetStatusData]:
         """Every asset the server holds state for."""
+        ...
+
+    def evidence(self, asset: str) -> list[bytes] | None:
+        """The JSON records kept for ``asset`` (``gearwatch.server.evidence``); None if unknown."""
         ...
 
 
@@ -159,8 +177,10 @@ def status_for(exc: BaseException) -> tuple[grpc.StatusCode, str]:
     agent retries), no room ``RESOURCE_EXHAUSTED`` (retried with backoff), and
     anything unexpected ``INTERNAL`` with only an id to find the logged traceback.
     """
-    if isinstance(exc, ProtocolError):
+    if isinstance(exc, ProtocolError | BaselineError):
         return grpc.StatusCode.INVALID_ARGUMENT, str(exc)
+    if isinstance(exc, FailedPreconditionError):
+        return grpc.StatusCode.FAILED_PRECONDITION, str(exc)
     if isinstance(exc, ShuttingDownError):
         return grpc.StatusCode.UNAVAILABLE, "server is shutting down"
     if isinstance(exc, TooManyStreamsError):
@@ -362,6 +382,32 @@ class AdminServicer:
         except Exception as exc:
             _fail(context, exc, "Admin.Relearn")
 
+    def import_baseline(
+        self, request: ingest_pb2.ImportBaselineRequest, context: grpc.ServicerContext
+    ) -> ingest_pb2.ImportBaselineResponse:
+        """Commission an asset on a baseline file; INVALID_ARGUMENT with the reason if refused.
+
+        NOT_FOUND for an asset the server does not serve, FAILED_PRECONDITION
+        for one that has committed no frame yet. The file travels whole in one
+        message, so it must fit the server's ``grpc.max_message_bytes``
+        (default 16 MiB; a larger one is refused RESOURCE_EXHAUSTED by gRPC).
+        """
+        try:
+            try:
+                asset = check_asset_id(request.asset)
+            except ValueError as exc:
+                raise ProtocolError(str(exc)) from None
+            log.warning(
+                "asset %s: baseline import (%d bytes) requested by %s",
+                asset,
+                len(request.baseline),
+                context.peer(),
+            )
+            detectors = self._handler.import_baseline(asset, request.baseline)
+            return ingest_pb2.ImportBaselineResponse(detectors=list(detectors))
+        except Exception as exc:
+            _fail(context, exc, "Admin.ImportBaseline")
+
     def status(
         self, request: ingest_pb2.StatusRequest, context: grpc.ServicerContext
     ) -> ingest_pb2.StatusResponse:
@@ -371,6 +417,22 @@ class AdminServicer:
             return ingest_pb2.StatusResponse(assets=[_asset_status(row) for row in rows])
         except Exception as exc:
             _fail(context, exc, "Admin.Status")
+
+    def evidence(
+        self, request: ingest_pb2.EvidenceRequest, context: grpc.ServicerContext
+    ) -> ingest_pb2.EvidenceResponse:
+        """The evidence kept for one asset; NOT_FOUND if unknown, INVALID_ARGUMENT if malformed."""
+        try:
+            try:
+                asset = check_asset_id(request.asset)
+            except ValueError as exc:
+                raise ProtocolError(str(exc)) from None
+            records = self._handler.evidence(asset)
+            if records is None:
+                raise AssetNotFoundError(f"no asset {asset!r} on this server")
+            return ingest_pb2.EvidenceResponse(records=records)
+        except Exception as exc:
+            _fail(context, exc, "Admin.Evidence")
 
 
 def _asset_status(row: AssetStatusData) -> ingest_pb2.AssetStatus:
@@ -411,12 +473,28 @@ def _handlers(
         request_deserializer=ingest_pb2.StatusRequest.FromString,
         response_serializer=ingest_pb2.StatusResponse.SerializeToString,
     )
+    import_baseline = grpc.unary_unary_rpc_method_handler(
+        admin.import_baseline,
+        request_deserializer=ingest_pb2.ImportBaselineRequest.FromString,
+        response_serializer=ingest_pb2.ImportBaselineResponse.SerializeToString,
+    )
+    evidence = grpc.unary_unary_rpc_method_handler(
+        admin.evidence,
+        request_deserializer=ingest_pb2.EvidenceRequest.FromString,
+        response_serializer=ingest_pb2.EvidenceResponse.SerializeToString,
+    )
     return [
         grpc.method_handlers_generic_handler(
             _STREAM_METHOD.containing_service.full_name, {_STREAM_METHOD.name: stream}
         ),
         grpc.method_handlers_generic_handler(
-            _ADMIN_SERVICE.full_name, {"Relearn": relearn, "Status": status}
+            _ADMIN_SERVICE.full_name,
+            {
+                "Relearn": relearn,
+                "Status": status,
+                "ImportBaseline": import_baseline,
+                "Evidence": evidence,
+            },
         ),
     ]
 

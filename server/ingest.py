@@ -17,7 +17,9 @@ baseline learned under other parameters (its fingerprint differs) stops the
 server with `StateMismatchError`, naming asset, detector and the differing keys,
 rather than being applied or silently re-learnt. A re-learn forgets the
 stored state in one transaction and starts from a fresh record in memory
-(learning phase, no S_d, no C_dd).
+(learning phase, no S_d, no C_dd). An imported baseline (`Ingest.import_baseline`,
+commissioning on a known-good recording) is checked in full, then committed
+like a block before it replaces the asset's state in memory.
 """
 
 from __future__ import annotations
@@ -31,11 +33,18 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from gearwatch.plugins.detector import Phase
+from gearwatch.server.baseline import decode_baseline, restore_baseline
 from gearwatch.server.config import ServerConfig
+from gearwatch.server.evidence import EvidenceStore
 from gearwatch.server.frames import Rejection, ValidFrame
-from gearwatch.server.grpc_service import AssetStatusData, DetectorStatusData
+from gearwatch.server.grpc_service import (
+    AssetNotFoundError,
+    AssetStatusData,
+    DetectorStatusData,
+    FailedPreconditionError,
+)
 from gearwatch.server.metrics import ServerMetrics
-from gearwatch.server.pipeline import AssetPipeline, Scored
+from gearwatch.server.pipeline import AssetPipeline, OperatingValues, Scored
 from gearwatch.server.plugin_host import PluginHost
 from gearwatch.server.state import (
     AssetState,
@@ -100,6 +109,7 @@ class Ingest:
         self._store = store
         self._metrics = metrics
         self._host = host
+        self._evidence = EvidenceStore()  # in memory only: gearwatch.server.evidence
         self._assets: dict[str, _Asset] = {}
         self._registry_lock = threading.Lock()
         refused: list[StateMismatchError] = []
@@ -224,10 +234,13 @@ class Ingest:
             if not fresh:
                 return served.last_sequence if served.last_sequence is not None else -1
             block = np.stack([f.samples for f in fresh])
-            scored = served.pipeline.process(block)
+            speed, load = _operating_state(fresh) if served.pipeline.binned else (None, None)
+            scored = served.pipeline.process(block, speed_rpm=speed, load=load)
             last = fresh[-1]
             try:
-                served.latest = _latest_values(served.latest, scored)
+                served.latest = _latest_values(
+                    served.latest, scored, served.pipeline.stale_latest()
+                )
                 served.samples_per_rev = int(block.shape[1])
                 served.last_timestamp = last.timestamp
                 state = served.record()
@@ -237,6 +250,7 @@ class Ingest:
                 self._reload(served)
                 raise
             served.last_sequence = last.sequence
+            self._evidence.observe(asset, served.pipeline, scored, fresh)
             self._metrics.board.record(
                 asset, scored, served.pipeline.slots, served.pipeline.revolutions, last.timestamp
             )
@@ -335,9 +349,98 @@ class Ingest:
             [s.name for s in served.pipeline.slots],
             revolutions=revolutions,
             last_timestamp=served.last_timestamp,
+            bins=served.pipeline.bin_labels(),
         )
         log.warning("asset %s: re-learning on operator request", asset)
         return True
+
+    def import_baseline(self, asset: str, baseline: bytes) -> tuple[str, ...]:
+        """Commission ``asset`` on a baseline file's bytes: it monitors from its next revolution.
+
+        Everything is checked before anything changes: the file's checksum and
+        version, then its fit to the asset's configured pipeline and revolution
+        length (`gearwatch.server.baseline.restore_baseline`, into a new
+        pipeline). Then, under the asset's lock, the new state is committed at
+        the asset's committed sequence number, as a block's would be, so a
+        restart keeps it; only after the commit does memory change. What a
+        re-learn resets is reset (latest results: no S_d or C_dd until the next
+        revolution); the sequence number and life revolutions are kept.
+        Returns the detectors that took the baseline, in pipeline order.
+
+        Raises
+        ------
+        AssetNotFoundError
+            If the server does not serve ``asset`` (a typo must not create one).
+        FailedPreconditionError
+            If ``asset`` has committed no frame yet: the store keeps an asset's
+            state with its committed sequence number, and inventing one would
+            drop a frame the agent has not sent.
+        gearwatch.server.baseline.BaselineError
+            If the bytes are not a valid baseline, or it does not fit (why).
+        """
+        with self._registry_lock:
+            served = self._assets.get(asset)
+        pipeline_config = self._config.pipeline_for(asset)
+        if served is None or pipeline_config is None:
+            raise AssetNotFoundError(f"no asset {asset!r} on this server")
+        where = f"the baseline for asset {asset!r}"
+        learned = decode_baseline(baseline, where)
+        with served.lock:
+            if served.last_sequence is None:
+                raise FailedPreconditionError(
+                    f"asset {asset!r} has committed no frame yet, and the state file keeps a "
+                    "baseline with the asset's committed position: start its agent, then import "
+                    "(what it learns meanwhile is replaced)"
+                )
+            pipeline = AssetPipeline(asset, pipeline_config, self._host)
+            restored = restore_baseline(
+                learned,
+                pipeline,
+                self._host.registrations(),
+                where=where,
+                samples_per_rev=served.samples_per_rev,
+            )
+            pipeline.revolutions = served.pipeline.revolutions
+            identities = identify_pipeline(pipeline, self._host.registrations())
+            record = capture(
+                pipeline,
+                identities,
+                latest={},
+                samples_per_rev=learned.samples_per_rev,
+                last_timestamp=served.last_timestamp,
+            )
+            self._store.commit(asset, served.last_sequence, record, pipeline.revolutions)
+            served.pipeline = pipeline
+            served.identities = identities
+            served.samples_per_rev = learned.samples_per_rev
+            served.latest = {}
+            self._reset_board(served)
+        log.warning(
+            "asset %s: baseline imported, monitoring from the next revolution: %s%s%s",
+            asset,
+            learned.describe(),
+            f"; not run here (ignored): {', '.join(restored.ignored)}" if restored.ignored else "",
+            "".join(f"; {note}" for note in restored.notes),
+        )
+        return restored.detectors
+
+    def _reset_board(self, served: _Asset) -> None:
+        """The asset's metrics as after a restart on its new state (counters start again)."""
+        self._metrics.board.remove_asset(served.name)
+        self._metrics.board.ensure_asset(
+            served.name,
+            [s.name for s in served.pipeline.slots],
+            revolutions=served.pipeline.revolutions,
+            last_timestamp=served.last_timestamp,
+        )
+        self._metrics.board.restore(served.name, {}, served.pipeline.slots)
+
+    def evidence(self, asset: str) -> list[bytes] | None:
+        """The asset's kept evidence (`gearwatch.server.evidence`); None if it is not served."""
+        with self._registry_lock:
+            if asset not in self._assets:
+                return None
+        return self._evidence.records(asset)
 
     def status(self) -> list[AssetStatusData]:
         """A snapshot of every served asset, sorted by id."""
@@ -363,9 +466,16 @@ class Ingest:
 
 
 def _latest_values(
-    previous: dict[str, LatestResult], scored: Sequence[Scored]
+    previous: dict[str, LatestResult],
+    scored: Sequence[Scored],
+    stale: frozenset[str] = frozenset(),
 ) -> dict[str, LatestResult]:
-    """Each detector's last row after this block (unchanged detectors keep theirs)."""
+    """Each detector's last row after this block (unchanged detectors keep theirs).
+
+    ``stale`` detectors have none: their last revolution's operating bin does
+    not monitor, so a row of another bin must not stand for it
+    (`AssetPipeline.stale_latest`).
+    """
     latest = dict(previous)
     for s in scored:
         results = s.results
@@ -378,7 +488,16 @@ def _latest_values(
             threshold=_finite(results.threshold),
             residual_variance=None if residual is None else _finite(residual[-1]),
         )
+    for name in stale:
+        latest.pop(name, None)
     return latest
+
+
+def _operating_state(frames: Sequence[ValidFrame]) -> tuple[OperatingValues, OperatingValues]:
+    """Each frame's speed and load as arrays, NaN where the frame carried none."""
+    speed = [np.nan if f.speed_rpm is None else f.speed_rpm for f in frames]
+    load = [np.nan if f.load is None else f.load for f in frames]
+    return np.array(speed, dtype=np.float64), np.array(load, dtype=np.float64)
 
 
 def _get(latest: LatestResult | None, name: str) -> float | None:

@@ -12,6 +12,17 @@ Counters are kept as well as gauges for decisions
 between two scrapes. ``gearwatch_revolutions_total`` shows the asset's life
 total, which the state store persists, so it does not restart at zero with the
 server.
+
+A detector with operating bins (`gearwatch.server.operating_bins`) shows in its
+``gearwatch_cdd``, ``gearwatch_score``, ``gearwatch_threshold`` and
+``gearwatch_learning_progress_ratio`` the bin of its last revolution: while
+that bin learns (or the revolution's bin is ``unknown``) C_dd is 0 and there is
+no score or threshold, whatever the other bins learned. Three families per bin
+say which bin that is and how far each has learned:
+``gearwatch_operating_bin_active`` (1 for the last revolution's bin, 0 for the
+others), ``gearwatch_operating_bin_learning_progress_ratio`` and
+``gearwatch_operating_bin_revolutions_total`` (``unknown`` included), all
+created at start for every configured bin; a detector without bins has none.
 """
 
 from __future__ import annotations
@@ -19,7 +30,7 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import metadata
 
 import numpy as np
@@ -30,7 +41,8 @@ from prometheus_client.platform_collector import PlatformCollector
 from prometheus_client.process_collector import ProcessCollector
 
 from gearwatch.plugins.detector import Phase
-from gearwatch.server.pipeline import DetectorSlot, Scored
+from gearwatch.server.operating_bins import UNKNOWN_BIN
+from gearwatch.server.pipeline import BinnedSlot, DetectorSlot, Scored
 from gearwatch.server.sensor_faults import SensorFault
 
 __all__ = [
@@ -79,8 +91,16 @@ VERSION = _package_version()
 
 
 @dataclass
+class _BinValues:
+    """One operating bin of a binned detector: its learning progress and revolutions routed."""
+
+    learning_progress: float = 0.0
+    revolutions: int = 0
+
+
+@dataclass
 class _DetectorValues:
-    """The latest values of one detector of one asset."""
+    """The latest values of one detector of one asset; ``bins`` only for a binned one."""
 
     cdd: int = 0
     score: float = _NAN
@@ -90,6 +110,55 @@ class _DetectorValues:
     learning_progress: float = 0.0
     flagged: int = 0
     errors: int = 0
+    bins: dict[str, _BinValues] | None = None
+    active_bin: str | None = None
+
+    def ensure_bins(self, labels: Sequence[str]) -> dict[str, _BinValues]:
+        """The bins ``labels`` and ``unknown``, existing values kept, others dropped."""
+        old = self.bins or {}
+        self.bins = {label: old.get(label) or _BinValues() for label in [*labels, UNKNOWN_BIN]}
+        return self.bins
+
+    def unscored(self) -> None:
+        """The last revolution's bin does not monitor: no decision, score or threshold of it."""
+        self.cdd = 0
+        self.score = self.threshold = self.severity = _NAN
+        self.residual_variance = None
+
+
+@dataclass(frozen=True)
+class _BinReport:
+    """A binned slot's bins after a block, read before taking the board's lock."""
+
+    name: str
+    progress: Mapping[str, float]
+    routed: Mapping[str, int]
+    active: str | None
+    monitoring: bool
+
+
+def _bin_report(slot: BinnedSlot) -> _BinReport:
+    baselines = slot.baselines
+    return _BinReport(
+        slot.name,
+        baselines.progress(),
+        dict(baselines.last_routed),
+        baselines.active_bin,
+        baselines.phase is Phase.MONITORING,
+    )
+
+
+def _take_bins(values: _DetectorValues, report: _BinReport) -> None:
+    """Put a binned slot's report on its values (routed counts are added)."""
+    bins = values.ensure_bins(list(report.progress))
+    for label, ratio in report.progress.items():
+        bins[label].learning_progress = ratio
+    for label, count in report.routed.items():
+        bins[label].revolutions += count
+    if report.active is not None:
+        values.active_bin = report.active
+    if not report.monitoring:
+        values.unscored()
 
 
 @dataclass
@@ -153,13 +222,15 @@ class ResultsBoard:
         detectors: Sequence[str],
         revolutions: int = 0,
         last_timestamp: float | None = None,
+        bins: Mapping[str, Sequence[str]] | None = None,
     ) -> None:
         """Put ``asset`` on the board with its detectors, so its series exist from the start.
 
         Detector values already on the board are kept; detectors not in
         ``detectors`` are removed (the pipeline changed). ``revolutions`` is the
         persisted life total and ``last_timestamp`` the stored time of the last
-        revolution, if known.
+        revolution, if known. ``bins`` gives a binned detector's bin labels
+        (`AssetPipeline.bin_labels`), so its per-bin series exist from the start too.
         """
         with self._lock:
             entry = self._assets.setdefault(asset, _AssetValues())
@@ -170,6 +241,9 @@ class ResultsBoard:
             entry.detectors = {
                 name: entry.detectors.get(name) or _DetectorValues() for name in detectors
             }
+            for name, labels in (bins or {}).items():
+                if name in entry.detectors:
+                    entry.detectors[name].ensure_bins(labels)
 
     def record(
         self,
@@ -198,6 +272,7 @@ class ResultsBoard:
         """
         latest = [(s.detector, _latest(s)) for s in scored]
         progress = [(s.name, s.learning_progress, s.errors) for s in slots]
+        bins = [_bin_report(s) for s in slots if isinstance(s, BinnedSlot)]
         with self._lock:
             entry = self._assets.setdefault(asset, _AssetValues())
             entry.served = True
@@ -210,6 +285,8 @@ class ResultsBoard:
                 values = entry.detectors.setdefault(name, _DetectorValues())
                 values.learning_progress = ratio
                 values.errors = errors
+            for report in bins:
+                _take_bins(entry.detectors.setdefault(report.name, _DetectorValues()), report)
 
     def restore(
         self,
@@ -224,11 +301,14 @@ class ResultsBoard:
         so S_d and C_dd are exposed again before the first new frame arrives.
         Counters are untouched.
         """
+        bins = {s.name: _bin_report(s) for s in slots if isinstance(s, BinnedSlot)}
         with self._lock:
             entry = self._assets.setdefault(asset, _AssetValues())
             for slot in slots:
                 values = entry.detectors.setdefault(slot.name, _DetectorValues())
                 values.learning_progress = slot.learning_progress
+                if slot.name in bins:
+                    _take_bins(values, replace(bins[slot.name], routed={}))
                 last = latest.get(slot.name)
                 if last is None:
                     continue
@@ -301,7 +381,10 @@ def _apply(values: _DetectorValues, latest: _Latest) -> None:
 
 
 def _copy(values: _DetectorValues) -> _DetectorValues:
-    return _DetectorValues(**vars(values))
+    copied = _DetectorValues(**vars(values))
+    if values.bins is not None:
+        copied.bins = {label: replace(b) for label, b in values.bins.items()}
+    return copied
 
 
 class _Families:
@@ -368,6 +451,23 @@ class _Families:
             "Revolutions kept from the detectors for a sensor fault since the server started.",
             labels=["asset", "kind"],
         )
+        binned = [*det, "bin"]
+        self.bin_active = GaugeMetricFamily(
+            "gearwatch_operating_bin_active",
+            "1 for the operating bin of the detector's last revolution, 0 for its other bins.",
+            labels=binned,
+        )
+        self.bin_learning = GaugeMetricFamily(
+            "gearwatch_operating_bin_learning_progress_ratio",
+            "Fraction of an operating bin's learning period done (1 = the bin monitors).",
+            labels=binned,
+        )
+        self.bin_revolutions = CounterMetricFamily(
+            "gearwatch_operating_bin_revolutions_total",
+            "Revolutions routed to an operating bin since the server started (unknown: no "
+            "speed or load where the bins need one; never scored).",
+            labels=binned,
+        )
 
     def add_asset(self, asset: str, values: _AssetValues) -> None:
         for reason, count in sorted(values.rejected.items()):
@@ -398,6 +498,12 @@ class _Families:
             self.severity.add_metric(labels, d.severity)
         if d.residual_variance is not None and not math.isnan(d.residual_variance):
             self.residual_variance.add_metric(labels, d.residual_variance)
+        for label, b in (d.bins or {}).items():
+            binned = [*labels, label]
+            self.bin_active.add_metric(binned, 1 if label == d.active_bin else 0)
+            self.bin_revolutions.add_metric(binned, b.revolutions)
+            if label != UNKNOWN_BIN:
+                self.bin_learning.add_metric(binned, b.learning_progress)
 
     def all(self) -> list[Metric]:
         return [
@@ -414,6 +520,9 @@ class _Families:
             self.errors,
             self.dropped,
             self.sensor_faults,
+            self.bin_active,
+            self.bin_learning,
+            self.bin_revolutions,
         ]
 
 

@@ -1,10 +1,16 @@
 """One asset's pipeline: its detectors, their learning length, and their saved state.
 
 The pipeline feeds each block of revolutions to every detector: to ``learn``
-until the detector has seen ``learn_revolutions``, then to ``score``. A
-detector that raises is isolated: the error is logged and counted, that
-detector's results for the block are dropped, the others go on. The same class
-serves the offline replay and the live server, so both compute the same thing.
+until the detector has seen ``learn_revolutions``, then to ``score``
+(`gearwatch.server.slots`). A detector that raises is isolated: the error is
+logged and counted, that detector's results for the block are dropped, the
+others go on. The same class serves the offline replay and the live server, so
+both compute the same thing.
+
+With ``operating_bins`` configured, each revolution's speed and load pick its
+bin (one vectorised ``searchsorted`` per block) and a binned detector learns
+and scores each bin's rows with that bin's baseline only. Without them, the
+speed and load play no part and nothing differs from a pipeline without bins.
 
 Before the detectors, `gearwatch.server.sensor_faults` screens the block: a
 clipped, flat or encoder-slipped revolution reaches no detector at all, so it
@@ -15,100 +21,41 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from gearwatch.plugins.base import apply_threshold_config
-from gearwatch.plugins.detector import Block, Detector, DetectorResults, Phase, StateError
-from gearwatch.server.pipeline_config import PipelineConfig
+from gearwatch.plugins.detector import Block, Detector, Phase, StateError
+from gearwatch.server.operating_bins import OperatingBins
+from gearwatch.server.pipeline_config import DetectorSpec, PipelineConfig
 from gearwatch.server.plugin_host import PluginError, PluginHost
 from gearwatch.server.sensor_faults import FaultReport, SensorFaultCheck
+from gearwatch.server.slots import BinnedSlot, DetectorSlot, OperatingBaselines, Scored
 
-__all__ = ["PIPELINE_STATE_VERSION", "AssetPipeline", "DetectorSlot", "Scored"]
+__all__ = [
+    "PIPELINE_STATE_VERSION",
+    "AssetPipeline",
+    "BinnedSlot",
+    "DetectorSlot",
+    "OperatingValues",
+    "Scored",
+]
 
 log = logging.getLogger(__name__)
 
 PIPELINE_STATE_VERSION = 1
+"""Version of `AssetPipeline.save_state`'s layout.
 
+Operating bins did not change it: a binned detector's baselines travel inside
+its own detector state (`gearwatch.server.slots.OperatingBaselines`, versioned
+on its own), so a state saved without bins restores exactly as before, and one
+saved per bin is refused by a detector configured without them (and back).
+"""
 
-@dataclass(frozen=True)
-class Scored:
-    """Results of one detector for consecutive revolutions starting at ``first``.
-
-    ``first`` counts revolutions over the asset's life (0 is the first ever
-    learned), so a writer can map results back to files or sequence numbers.
-    When the sensor-fault check took revolutions out, the rows are not
-    consecutive and ``index`` holds each row's life revolution.
-    """
-
-    detector: str
-    first: int
-    results: DetectorResults
-    index: NDArray[np.int64] | None = None
-
-
-def _scored(name: str, lives: NDArray[np.int64], results: DetectorResults) -> Scored:
-    """A `Scored` for rows at life revolutions ``lives`` (increasing); ``index`` only if gapped."""
-    first = int(lives[0]) if lives.shape[0] else 0
-    gapped = lives.shape[0] > 0 and int(lives[-1]) - first != lives.shape[0] - 1
-    return Scored(name, first, results, np.asarray(lives, dtype=np.int64) if gapped else None)
-
-
-class DetectorSlot:
-    """A detector in a pipeline, with its learning count and error count."""
-
-    def __init__(self, name: str, plugin: str, detector: Detector, learn_revolutions: int) -> None:
-        self.name = name
-        self.plugin = plugin
-        self.detector = detector
-        self.learn_revolutions = learn_revolutions
-        self.learned = 0
-        self.errors = 0
-        self.last_error: str | None = None
-        self._learned_at: list[int] = []  # life revolutions learned on (labels the fit's rows)
-
-    @property
-    def learning_progress(self) -> float:
-        """Fraction of the learning period done (1.0 once monitoring)."""
-        if self.detector.phase is Phase.MONITORING:
-            return 1.0
-        return min(self.learned / self.learn_revolutions, 1.0)
-
-    def feed(
-        self, block: Block, first: int, index: NDArray[np.int64] | None = None
-    ) -> list[Scored]:
-        """Learn on or score ``block``, whose first row is life revolution ``first``.
-
-        ``index``, when given, is each row's life revolution (the rows are not
-        consecutive: revolutions with sensor faults were taken out).
-        """
-        lives = first + np.arange(block.shape[0], dtype=np.int64) if index is None else index
-        out: list[Scored] = []
-        if self.detector.phase is Phase.LEARNING:
-            take = min(self.learn_revolutions - self.learned, block.shape[0])
-            if take > 0:
-                self.detector.learn(block[:take])
-                self.learned += take
-                self._learned_at.extend(lives[:take].tolist())
-            if self.learned < self.learn_revolutions:
-                return out
-            out.append(self._finish(int(lives[take - 1]) + 1 if take else first))
-            block, lives = block[take:], lives[take:]
-        if block.shape[0]:
-            out.append(_scored(self.name, lives, self.detector.score(block)))
-        return out
-
-    def _finish(self, end: int) -> Scored:
-        """Fit the detector; its rows are labelled with the revolutions it learned on."""
-        results = self.detector.finish_learning()
-        learned_at, self._learned_at = self._learned_at, []
-        if len(learned_at) == len(results):
-            return _scored(self.name, np.asarray(learned_at, dtype=np.int64), results)
-        # restored mid-learning: the revolutions before the restart are taken as consecutive
-        return Scored(self.name, end - self.learned, results)
+OperatingValues = NDArray[np.float64]
+"""One value per revolution of a block (speed in rpm, or load), NaN where unknown."""
 
 
 class AssetPipeline:
@@ -141,31 +88,102 @@ class AssetPipeline:
 
     def _new_slot(self, name: str) -> DetectorSlot:
         spec = next(s for s in self.config.detectors if s.name == name)
+        learn = self.config.learn_revolutions
+        bins = self.config.bins_for(spec)
+        if bins is None:
+            return DetectorSlot(spec.name, spec.plugin, self._detector(spec), learn)
+        baselines = OperatingBaselines(
+            spec.name, spec.plugin, bins, lambda: self._detector(spec), learn
+        )
+        return BinnedSlot(spec.name, spec.plugin, baselines, learn)
+
+    def _detector(self, spec: DetectorSpec) -> Detector:
         detector = self._host.create(spec.plugin, spec.params)
         try:
             apply_threshold_config(detector, spec.threshold)
         except ValueError as exc:
             raise PluginError(f"detector {spec.name!r}: threshold: {exc}") from exc
-        return DetectorSlot(spec.name, spec.plugin, detector, self.config.learn_revolutions)
+        return detector
 
-    def process(self, block: Block) -> list[Scored]:
+    @property
+    def binned(self) -> bool:
+        """True if a detector keeps baselines per operating bin (speed and load matter)."""
+        return any(isinstance(s, BinnedSlot) for s in self.slots)
+
+    def process(
+        self,
+        block: Block,
+        *,
+        speed_rpm: OperatingValues | None = None,
+        load: OperatingValues | None = None,
+    ) -> list[Scored]:
         """Run every detector on ``block``; returns what was scored, detector by detector.
 
         The sensor-fault check runs first: the revolutions it flags reach no
         detector, neither to learn nor to score (`last_faults` says which).
+        ``speed_rpm`` and ``load`` (one value per row, NaN where unknown; None
+        for all unknown) route each revolution to its operating bin; detectors
+        without bins ignore them. A binned detector's results are per bin, the
+        last revolution's bin last.
         """
         first = self.revolutions
         clean, index = self._screen(block, first)
+        codes = self._route(block.shape[0], clean.shape[0], index, first, speed_rpm, load)
         out: list[Scored] = []
         for slot in self.slots if clean.shape[0] else ():
             try:
-                out.extend(slot.feed(clean, first, index))
+                if isinstance(slot, BinnedSlot):
+                    out.extend(slot.feed_binned(clean, first, index, codes[slot.bins]))
+                else:
+                    out.extend(slot.feed(clean, first, index))
             except Exception as exc:
                 slot.errors += 1
                 slot.last_error = f"{type(exc).__name__}: {exc}"
                 log.exception("asset %s: detector %s failed", self.asset, slot.name)
         self.revolutions += block.shape[0]
         return out
+
+    def _route(
+        self,
+        rows: int,
+        kept: int,
+        index: NDArray[np.int64] | None,
+        first: int,
+        speed_rpm: OperatingValues | None,
+        load: OperatingValues | None,
+    ) -> dict[OperatingBins, NDArray[np.intp]]:
+        """Each binning's bin codes of the ``kept`` rows the screen left of ``rows``."""
+        binned = [s for s in self.slots if isinstance(s, BinnedSlot)]
+        if not binned:
+            return {}
+        for slot in binned:
+            slot.baselines.last_routed = {}
+        values = {"speed_rpm": speed_rpm, "load": load}
+        for name, given in values.items():
+            if given is not None and given.shape != (rows,):
+                raise ValueError(f"{name}: expected {rows} values, got shape {given.shape}")
+            if given is not None and index is not None:
+                values[name] = given[index - first]
+        return {
+            bins: bins.route(kept, speed_rpm=values["speed_rpm"], load=values["load"])
+            for bins in {s.bins for s in binned}
+        }
+
+    def bin_labels(self) -> dict[str, tuple[str, ...]]:
+        """Each binned detector's bin labels (``unknown`` not among them), for the metrics."""
+        return {s.name: s.bins.labels for s in self.slots if isinstance(s, BinnedSlot)}
+
+    def stale_latest(self) -> frozenset[str]:
+        """Binned detectors whose last revolution's bin does not monitor (learning, or unknown).
+
+        Their last scored row is another bin's: it must not stand as the
+        detector's current C_dd, score or threshold.
+        """
+        return frozenset(
+            s.name
+            for s in self.slots
+            if isinstance(s, BinnedSlot) and s.detector.phase is not Phase.MONITORING
+        )
 
     def _screen(self, block: Block, first: int) -> tuple[Block, NDArray[np.int64] | None]:
         """The block without its sensor-faulty revolutions, and their life index if any left."""

@@ -12,18 +12,25 @@ compute the same thing::
         params: {relative: true}
       - {plugin: cepstrum, params: {pinion_teeth: 20, wheel_teeth: 21}}
       - {plugin: rms, threshold: {policy: false_alarm, pfa: 0.001}}   # S_d's policy
+      - {plugin: kurtosis, operating_bins: false}   # one baseline whatever the operating state
     sensor_faults: {clip_fraction: 0.01}    # or false; see gearwatch.server.sensor_faults
+    operating_bins: {speed_rpm: [600, 1200, 1800], load: [25, 50, 75]}
+
+``operating_bins`` (off by default) gives every detector one baseline per
+operating bin (`gearwatch.server.operating_bins`); a detector entry may give
+its own edges or opt out with ``operating_bins: false``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 from gearwatch.common.config_file import ConfigError
 from gearwatch.plugins.registry import check_name
 from gearwatch.plugins.threshold import policy_from_config
+from gearwatch.server.operating_bins import OperatingBins, parse_operating_bins
 from gearwatch.server.sensor_faults import (
     DEFAULT_SENSOR_FAULTS,
     SensorFaultConfig,
@@ -41,7 +48,7 @@ __all__ = [
 ]
 
 
-PIPELINE_KEYS = frozenset({"detectors", "learn_revolutions", "sensor_faults"})
+PIPELINE_KEYS = frozenset({"detectors", "learn_revolutions", "operating_bins", "sensor_faults"})
 """The keys of a pipeline section (server assets, replay's ``--config``)."""
 
 
@@ -52,12 +59,15 @@ class DetectorSpec:
     ``threshold`` is the threshold policy's configuration
     (`gearwatch.plugins.policy_from_config` input, normalised: every option
     present), or None for the detector's default, the paper's max · f_m.
+    ``operating_bins`` is the detector's own bin edges, False if it keeps one
+    baseline whatever the pipeline's bins, or None to take the pipeline's.
     """
 
     name: str
     plugin: str
     params: Mapping[str, Any] = field(default_factory=dict)
     threshold: Mapping[str, Any] | None = None
+    operating_bins: OperatingBins | Literal[False] | None = None
 
 
 @dataclass(frozen=True)
@@ -65,12 +75,20 @@ class PipelineConfig:
     """The detectors of one asset, the healthy revolutions they learn on, the sensor checks.
 
     ``sensor_faults`` None runs no sensor-fault check (every revolution reaches
-    the detectors).
+    the detectors). ``operating_bins`` None keeps one baseline per detector;
+    bins give each detector that does not opt out one baseline per bin.
     """
 
     detectors: tuple[DetectorSpec, ...]
     learn_revolutions: int = 50
     sensor_faults: SensorFaultConfig | None = DEFAULT_SENSOR_FAULTS
+    operating_bins: OperatingBins | None = None
+
+    def bins_for(self, spec: DetectorSpec) -> OperatingBins | None:
+        """The bins ``spec`` keeps a baseline per: its own, none, or the pipeline's."""
+        if spec.operating_bins is False:
+            return None
+        return spec.operating_bins or self.operating_bins
 
 
 DEFAULT_PIPELINE = PipelineConfig(
@@ -109,11 +127,11 @@ def _detector_spec(item: Any, where: str) -> DetectorSpec:
         item = {"plugin": item}
     if not isinstance(item, Mapping):
         raise ConfigError(f"{where}: expected a detector name or a mapping, got {item!r}")
-    unknown = set(item) - {"name", "plugin", "params", "threshold"}
+    unknown = set(item) - {"name", "plugin", "params", "threshold", "operating_bins"}
     if unknown:
         raise ConfigError(
             f"{where}: unknown keys {sorted(unknown, key=str)} "
-            "(expected name, plugin, params, threshold)"
+            "(expected name, plugin, params, threshold, operating_bins)"
         )
     plugin = item.get("plugin", item.get("name"))
     if plugin is None:
@@ -133,7 +151,19 @@ def _detector_spec(item: Any, where: str) -> DetectorSpec:
             threshold = policy_from_config(item["threshold"]).config()
         except ValueError as exc:
             raise ConfigError(f"{where}.threshold: {exc}") from None
-    return DetectorSpec(name=name, plugin=plugin, params=dict(params), threshold=threshold)
+    bins: OperatingBins | Literal[False] | None = None
+    if "operating_bins" in item:
+        bins = _operating_bins(item["operating_bins"], f"{where}.operating_bins") or False
+    return DetectorSpec(
+        name=name, plugin=plugin, params=dict(params), threshold=threshold, operating_bins=bins
+    )
+
+
+def _operating_bins(data: Any, where: str) -> OperatingBins | None:
+    try:
+        return parse_operating_bins(data)
+    except ValueError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
 
 
 def parse_pipeline(
@@ -181,4 +211,9 @@ def parse_pipeline(
             faults = parse_sensor_faults(data["sensor_faults"])
         except ValueError as exc:
             raise ConfigError(f"{where}.sensor_faults: {exc}") from None
-    return PipelineConfig(detectors=detectors, learn_revolutions=learn, sensor_faults=faults)
+    bins = default.operating_bins
+    if "operating_bins" in data:
+        bins = _operating_bins(data["operating_bins"], f"{where}.operating_bins")
+    return PipelineConfig(
+        detectors=detectors, learn_revolutions=learn, sensor_faults=faults, operating_bins=bins
+    )

@@ -328,6 +328,28 @@ class GearHealthDetector(ThresholdedDetector):
             below = float(np.nextafter(1.0, 0.0))
             return np.where(cdd == 1, np.maximum(ratio, 1.0), np.minimum(ratio, below))
 
+    def evidence(self) -> dict[str, Any] | None:
+        """The stream's TSA evidence, with the fused indicators and where each stands.
+
+        `~gearwatch.plugins.gear_detectors.stream.IndicatorStream.evidence`,
+        its ``indicators`` replaced by the fused ones (NA4* included), and once
+        fitted ``healthy`` (each indicator's learning median, back from logs)
+        and ``z`` (its robust z of step 2): the indicator with the largest
+        |z| is the one that moved the score, which the score alone does not say.
+        """
+        evidence = self._stream.evidence()
+        if evidence is None:
+            return None
+        raw = self._stream.last_values()
+        vector = self._vectors({n: np.array([v]) for n, v in raw.items()})
+        evidence["indicators"] = dict(zip(self.indicators, vector[0].tolist(), strict=True))
+        if self.location_ is not None:
+            z = self._z(vector)[0]
+            healthy = np.exp(self.location_)
+            evidence["healthy"] = dict(zip(self.indicators, healthy.tolist(), strict=True))
+            evidence["z"] = dict(zip(self.indicators, z.tolist(), strict=True))
+        return evidence
+
     def model_state(self) -> dict[str, Any]:
         """The stream, the learning values (mid-learning) or the fitted standardisation."""
         fitted = None

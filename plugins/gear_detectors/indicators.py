@@ -165,6 +165,15 @@ class IndicatorDetector(ThresholdedDetector):
         values, computed = self._stream.update(block)
         return self.finish_values(values, computed), {}
 
+    def evidence(self) -> dict[str, Any] | None:
+        """The TSA this detector's values come from, its signals and orders (for an analyst).
+
+        `~gearwatch.plugins.gear_detectors.stream.IndicatorStream.evidence`:
+        ``indicators`` holds the raw values read (``fm4``; NA4's
+        ``residual_m4`` and ``residual_m2``), the record around it the score.
+        """
+        return self._stream.evidence()
+
     def model_state(self) -> dict[str, Any]:
         """The TSA stream, the learning values (mid-learning) and the baseline."""
         return {

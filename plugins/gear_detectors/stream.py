@@ -32,6 +32,12 @@ name                      value                                       needs teet
 Without ``teeth`` the regular signal is the shaft orders ``1..shaft_harmonics``
 alone, so the residual and difference signals are the TSA without them (and
 still hold the mesh harmonics).
+
+`IndicatorStream.evidence` gives what a vibration analyst reads when a
+detector on the stream alarms: the current TSA, its residual and difference
+signals, the order spectrum and the orders it was cut at, and the last values.
+It is computed only when asked (the server asks for flagged revolutions, rate
+limited: `gearwatch.server.evidence`), never per revolution.
 """
 
 from __future__ import annotations
@@ -56,7 +62,14 @@ from gearwatch.plugins.gear import (
     sideband_level_factor,
 )
 
-__all__ = ["INDICATORS", "NEED_TEETH", "IndicatorStream", "check_int"]
+__all__ = [
+    "INDICATORS",
+    "MAX_EVIDENCE_ORDER",
+    "MAX_EVIDENCE_SAMPLES",
+    "NEED_TEETH",
+    "IndicatorStream",
+    "check_int",
+]
 
 NEED_TEETH = frozenset({"fm0", "energy_ratio", "sideband_level", "envelope_m2", "envelope_m4"})
 """Indicators that are defined only about the mesh order, so only with ``teeth``."""
@@ -78,6 +91,18 @@ INDICATORS = (
     "envelope_m4",
 )
 """Every value `IndicatorStream` can compute, in a fixed order."""
+
+MAX_EVIDENCE_SAMPLES = 4096
+"""Longest signal `IndicatorStream.evidence` gives; longer revolutions are reduced for display.
+
+1,200 samples (the paper's bench) pass whole. A 262,144-sample revolution
+would make each signal some 2.5 MB of JSON, more than the server keeps for a
+record, so it is cut into buckets that each keep their largest-magnitude
+sample: an impact stays visible, which every-n-th-sample decimation would lose.
+"""
+
+MAX_EVIDENCE_ORDER = 2048
+"""Highest order of the spectrum in `IndicatorStream.evidence` (all of it up to p/2 = 2048)."""
 
 
 def check_int(name: str, value: Any, *, minimum: int, optional: bool = False) -> None:
@@ -149,6 +174,7 @@ class IndicatorStream:
         self.window, self.hop, self.teeth = window, hop, teeth
         self.shaft_harmonics, self.sidebands = shaft_harmonics, sidebands
         self._averager: SynchronousAverager | None = None
+        self._tsa: NDArray[np.float64] | None = None  # the TSA after the last revolution
         self._last = np.full(len(self.names), np.nan)
         self._wanted = frozenset(self.names)
 
@@ -171,6 +197,7 @@ class IndicatorStream:
         step = self.hop if hop is None else hop
         first = self._averager.seen + 1  # 1-based count of the block's first revolution
         tsa = self._averager.update(block)
+        self._tsa = tsa[-1].copy()
         counts = np.arange(first, first + rows)
         computed = (counts >= self.window) & ((counts - self.window) % step == 0)
         out = np.empty((rows, len(self.names)))
@@ -229,6 +256,71 @@ class IndicatorStream:
             got["envelope_m2"], got["envelope_m4"] = central_moments(env)
         return np.stack([got[n] for n in self.names], axis=1)
 
+    def last_values(self) -> dict[str, float]:
+        """The values computed last, by name (NaN before the window is first full)."""
+        return {n: float(v) for n, v in zip(self.names, self._last, strict=True)}
+
+    def evidence(self) -> dict[str, Any] | None:
+        """The current TSA, its signals and order spectrum, the orders named, the last values.
+
+        ``None`` before the first revolution. One `gear_signals` transform of
+        the current TSA (≈ 0.2 ms at 1,200 samples), so call it for a flagged
+        revolution, not for every one. Keys (numpy arrays are one value per
+        sample or order):
+
+        ``kind``
+            ``"tsa"``: the layout `gearwatch inspect` plots.
+        ``samples_per_rev``, ``decimation``
+            p, and the bucket size the signals were reduced by (1: whole;
+            see `MAX_EVIDENCE_SAMPLES`); sample i spans shaft angle
+            ``[i·d, (i+1)·d) / p`` revolutions.
+        ``window``, ``hop``, ``revolutions_averaged``
+            The TSA's window, the computation hop, and how many revolutions
+            the current TSA averages (``window`` once full).
+        ``teeth``, ``shaft_harmonics``, ``sidebands``
+            The configuration the signals were cut with.
+        ``tsa``, ``residual``, ``difference``
+            The TSA as averaged (its mean included) and its residual and
+            difference signals (`~gearwatch.plugins.gear.signals`).
+        ``orders``
+            One-sided amplitude at orders ``0..min(p/2, MAX_EVIDENCE_ORDER)``
+            of the TSA, DC set to 0.
+        ``shaft_orders``, ``mesh_orders``, ``sideband_orders``
+            The orders the regular signal holds, within that range.
+        ``indicators``
+            `last_values`: the values computed at the last hop.
+        """
+        if self._tsa is None:
+            return None
+        p = int(self._tsa.shape[0])
+        s = gear_signals(
+            self._tsa,
+            teeth=self.teeth,
+            shaft_harmonics=self.shaft_harmonics,
+            sidebands=self.sidebands,
+        )
+        top = min(p // 2, MAX_EVIDENCE_ORDER)
+        step = -(-p // MAX_EVIDENCE_SAMPLES)
+        return {
+            "kind": "tsa",
+            "samples_per_rev": p,
+            "decimation": step,
+            "window": self.window,
+            "hop": self.hop,
+            "revolutions_averaged": min(self.seen, self.window),
+            "teeth": self.teeth,
+            "shaft_harmonics": self.shaft_harmonics,
+            "sidebands": self.sidebands,
+            "tsa": _peak_buckets(self._tsa.copy(), step),
+            "residual": _peak_buckets(s.residual[0], step),
+            "difference": _peak_buckets(s.difference[0], step),
+            "orders": s.spectrum[0, : top + 1],
+            "shaft_orders": _orders_up_to(np.flatnonzero(s.masks.shaft), top),
+            "mesh_orders": _orders_up_to(s.masks.mesh_orders, top),
+            "sideband_orders": _orders_up_to(np.flatnonzero(s.masks.sidebands), top),
+            "indicators": self.last_values(),
+        }
+
     def state_dict(self) -> dict[str, Any]:
         """The averager and the last computed values (NaN as null), JSON-compatible."""
         return {
@@ -251,4 +343,40 @@ class IndicatorStream:
         if restored is not None and restored.window != self.window:
             raise StateError(f"averager window {restored.window}, configured {self.window}")
         self._averager = restored
+        self._tsa = None if restored is None or not restored.seen else _current_tsa(averager)
         self._last = np.array(last, dtype=np.float64)
+
+
+def _current_tsa(state: Mapping[str, Any]) -> NDArray[np.float64]:
+    """The TSA a restored averager stands at: its running sum over the revolutions it holds.
+
+    Multiplied by the reciprocal, as the averager itself does, so it is the
+    row its last update returned.
+    """
+    count = min(int(state["seen"]), int(state["window"]))
+    return np.asarray(state["sum"], dtype=np.float64) * (1.0 / count)
+
+
+def _orders_up_to(orders: NDArray[np.integer[Any]], top: int) -> list[int]:
+    return [int(k) for k in orders if k <= top]
+
+
+def _peak_buckets(signal: NDArray[np.float64], step: int) -> NDArray[np.float64]:
+    """``signal`` in buckets of ``step`` samples, each kept as its largest-magnitude sample.
+
+    A display reduction that keeps impacts (every ``step``-th sample would
+    miss a one-sample peak); ``step`` 1 returns ``signal`` itself.
+
+    Examples
+    --------
+    >>> _peak_buckets(np.array([0.1, -3.0, 0.2, 0.5, 1.0]), 2).tolist()
+    [-3.0, 0.5, 1.0]
+    """
+    if step == 1:
+        return signal
+    buckets = -(-signal.shape[0] // step)
+    padded = np.zeros(buckets * step)
+    padded[: signal.shape[0]] = signal
+    rows = padded.reshape(buckets, step)
+    peaks: NDArray[np.float64] = rows[np.arange(buckets), np.argmax(np.abs(rows), axis=1)]
+    return peaks

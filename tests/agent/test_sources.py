@@ -1,4 +1,4 @@
-"""Sources: pacing, the simulator and file sources, and the pluggable registry."""
+"""Sources: pacing, the simulator and file sources, and the source plugin host."""
 
 from __future__ import annotations
 
@@ -12,6 +12,13 @@ from numpy.typing import NDArray
 
 from gearwatch.agent import sources
 from gearwatch.agent.config import ConfigError, FramingConfig, SourceConfig
+from gearwatch.agent.source_plugins import (
+    AUTOLOAD_ENV,
+    DISABLE_ENV,
+    SourceHost,
+    SourceRegistry,
+    hookimpl,
+)
 from gearwatch.agent.sources import (
     FileSource,
     FramedFile,
@@ -199,56 +206,90 @@ def test_realtime_needs_a_known_speed() -> None:
 
 
 def test_unknown_type_lists_the_known_ones() -> None:
-    with pytest.raises(ConfigError, match=r"source\.type: expected one of file, simulator, tacho"):
+    with pytest.raises(
+        ConfigError, match=r"source\.type: expected one of file, pipe, simulator, stdin, tacho"
+    ):
         build_source(source_config("camera"), FramingConfig())
 
 
-def test_registry_dict_takes_in_process_sources(monkeypatch: pytest.MonkeyPatch) -> None:
-    class Constant:
-        samples_per_rev = 8
+class Constant:
+    samples_per_rev = 8
 
-        def blocks(self) -> Iterator[RevolutionBlock]:
-            yield RevolutionBlock(np.ones((2, 8)), np.array([1.0, 2.0]))
+    def blocks(self) -> Iterator[RevolutionBlock]:
+        yield RevolutionBlock(np.ones((2, 8)), np.array([1.0, 2.0]))
 
-    monkeypatch.setitem(sources.SOURCES, "constant", lambda config, framing: Constant())
-    source = build_source(source_config("constant"), FramingConfig(samples_per_rev=8))
+
+class InProcessPlugin:
+    """A plugin object registered in-process, as an embedding application would."""
+
+    @hookimpl
+    def gearwatch_register_sources(self, register: SourceRegistry) -> None:
+        register("constant", lambda options, context: Constant(), description="ones")
+
+
+def test_in_process_plugins_add_sources_and_the_length_is_checked() -> None:
+    host = SourceHost(autoload=False, extra_plugins=[InProcessPlugin()])
+    (constant,) = [r for r in host.registrations() if r.name == "constant"]
+    assert constant.origin.startswith("plugin ") and constant.description == "ones"
+    source = host.build(source_config("constant"), FramingConfig(samples_per_rev=8))
     assert len(collect(source)[0]) == 2
     with pytest.raises(ConfigError, match="gives 8 samples per revolution"):
-        build_source(source_config("constant"), FramingConfig(samples_per_rev=16))
+        host.build(source_config("constant"), FramingConfig(samples_per_rev=16))
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) in source: x \(known: none\)"):
+        host.build(source_config("constant", x=1), FramingConfig(samples_per_rev=8))
 
 
-def fake_entry_points(*entries: importlib.metadata.EntryPoint):  # type: ignore[no-untyped-def]
-    def select(*, group: str) -> tuple[importlib.metadata.EntryPoint, ...]:
-        assert group == sources.ENTRY_POINT_GROUP
-        return entries
+class Shadowing:
+    @hookimpl
+    def gearwatch_register_sources(self, register: SourceRegistry) -> None:
+        register("file", lambda options, context: Constant())
 
-    return select
+
+class Raising:
+    @hookimpl
+    def gearwatch_register_sources(self, register: SourceRegistry) -> None:
+        raise RuntimeError("no driver")
+
+
+def test_a_plugin_cannot_take_a_built_in_name_and_a_raising_hook_skips_only_itself() -> None:
+    host = SourceHost(autoload=False, extra_plugins=[Shadowing(), Raising(), InProcessPlugin()])
+    assert host.names() == ["constant", "file", "pipe", "simulator", "stdin", "tacho"]
+    reasons = [b.reason for b in host.broken()]
+    assert len(reasons) == 2
+    assert any("registered twice: by built-in and by plugin" in r for r in reasons)
+    assert any("RuntimeError: no driver" in r for r in reasons)
+    with pytest.raises(ConfigError, match=r"plugins skipped: .*no driver"):
+        host.build(source_config("camera"), FramingConfig())
 
 
 def entry(name: str, value: str) -> importlib.metadata.EntryPoint:
-    return importlib.metadata.EntryPoint(name=name, value=value, group=sources.ENTRY_POINT_GROUP)
+    return importlib.metadata.EntryPoint(name=name, value=value, group="gearwatch")
 
 
-def test_entry_point_sources_load_lazily_and_cannot_shadow_built_ins(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+def test_entry_points_of_the_gearwatch_group_are_loaded_and_broken_ones_reported(
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    monkeypatch.delenv(sources.AUTOLOAD_ENV, raising=False)
-    monkeypatch.setattr(
-        importlib.metadata,
-        "entry_points",
-        fake_entry_points(
-            entry("replay", "gearwatch.agent.sources:_plain_file_source"),
-            entry("file", "no.such.module:factory"),
-            entry("broken", "no.such.module:factory"),
-        ),
+    monkeypatch.delenv(AUTOLOAD_ENV, raising=False)
+    monkeypatch.delenv(DISABLE_ENV, raising=False)
+    found = (
+        entry("constant", f"{__name__}:PLUGIN"),
+        entry("rms_detectors", "gearwatch.plugins.builtin"),  # a detector plugin: passed over
+        entry("broken", "no.such.module"),
     )
-    found = sources.available_sources()
-    assert found["file"] is sources.SOURCES["file"]
-    config = source_config("replay", paths=str(angular_file(tmp_path)))
-    assert (
-        sum(len(b) for b in collect(build_source(config, FramingConfig(samples_per_rev=8)))) == 10
-    )
-    with pytest.raises(SourceError, match="source plugin broken"):
-        build_source(source_config("broken"), FramingConfig())
-    monkeypatch.setenv(sources.AUTOLOAD_ENV, "1")
-    assert set(sources.available_sources()) == set(sources.SOURCES)
+
+    def select(*, group: str) -> tuple[importlib.metadata.EntryPoint, ...]:
+        assert group == "gearwatch"
+        return found
+
+    monkeypatch.setattr(importlib.metadata, "entry_points", select)
+    host = SourceHost()
+    assert "constant" in host.names()
+    (broken,) = host.broken()
+    assert broken.name == "broken" and "ModuleNotFoundError" in broken.reason
+    monkeypatch.setenv(DISABLE_ENV, "broken")
+    assert SourceHost().broken() == [] and SourceHost().disabled() == ["broken"]
+    monkeypatch.setenv(AUTOLOAD_ENV, "1")
+    assert "constant" not in SourceHost().names()
+
+
+PLUGIN = InProcessPlugin()

@@ -51,14 +51,16 @@ def test_detectors_and_memory_write_the_table_and_the_json(tmp_path: Path) -> No
 
     detectors = results["detectors"]
     rates = detectors["revolutions_per_cpu_second"]
-    assert set(rates) == {"optimal_filter", "kurtosis", "cepstrum", "gear_health", "kalman_loop"}
-    assert all(_is_number(v) for v in rates.values())
-    assert set(detectors["ratio_vs_kalman_loop"]) == {
+    assert set(rates) == {
         "optimal_filter",
         "kurtosis",
         "cepstrum",
         "gear_health",
+        "optimal_filter_residual",
+        "kalman_loop",
     }
+    assert all(_is_number(v) for v in rates.values())
+    assert set(detectors["ratio_vs_kalman_loop"]) == set(rates) - {"kalman_loop"}
     # the loop baseline computes the same σ_r² as the fast filter, so the ratio is fair
     assert detectors["loop_vs_filter_max_relative_difference"] < 1e-6
 

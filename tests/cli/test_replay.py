@@ -169,3 +169,132 @@ def test_config_file_chooses_detectors_and_framing(
     assert code == 0
     assert {r["detector"] for r in rows} == {"of_fixed"}
     assert sum(r["phase"] == "learning" for r in rows) == 10
+
+
+# -- baselines: --baseline-out, --baseline ------------------------------------------------
+
+TWO = ("--detector", "optimal_filter", "--detector", "kurtosis")
+
+
+@pytest.fixture
+def learned(good: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Path:
+    """A baseline learned on the first day (20 revolutions learned, 10 monitored)."""
+    path = tmp_path / "day1.baseline.json"
+    code = main(
+        ["replay", "--learn-revolutions", "20", *TWO, str(good[0]), "--baseline-out", str(path)]
+    )
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert f"baseline written to {path}: detectors optimal_filter, kurtosis; 30 revolutions" in err
+    return path
+
+
+def test_a_saved_baseline_scores_the_next_day_as_one_replay_of_both(
+    good: list[Path], learned: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, _ = _replay(capsys, *TWO, *good)
+    assert code == 0
+    both = [json.loads(line) for line in out.splitlines()]
+    # no --learn-revolutions, no --samples-per-rev: both come from the baseline
+    code = main(["replay", "--quiet", *TWO, str(good[1]), "--baseline", str(learned)])
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert code == 0
+    assert {r["phase"] for r in rows} == {"monitoring"}
+    assert rows == [r for r in both if r["file"] == str(good[1])]
+
+
+def test_compare_from_a_baseline_learns_nothing(
+    good: list[Path], learned: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["compare", "--quiet", *TWO, str(good[1]), "--baseline", str(learned)])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "learning" not in out and f"| {good[1]} |" in out
+
+
+def test_a_damaged_baseline_is_refused_naming_the_file(
+    good: list[Path], learned: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = bytearray(learned.read_bytes())
+    data[200] ^= 0x01
+    learned.write_bytes(bytes(data))
+    code = main(["replay", "--quiet", *TWO, str(good[1]), "--baseline", str(learned)])
+    out, err = capsys.readouterr()
+    assert code == 2 and out == ""
+    assert f"gearwatch replay: error: {learned}: fails its sha256 checksum" in err
+
+
+@pytest.mark.parametrize(
+    ("extra", "shown"),
+    [
+        (("--samples-per-rev", "1024"), "revolutions of 1024 samples here, the baseline was"),
+        (("--learn-revolutions", "25"), "learn_revolutions 20 → 25"),
+        (("--detector", "rms"), "detector 'rms' is not in the baseline"),
+    ],
+    ids=["revolution length", "learning length", "detector it lacks"],
+)
+def test_a_baseline_that_does_not_fit_is_refused_naming_what_differs(
+    good: list[Path],
+    learned: Path,
+    capsys: pytest.CaptureFixture[str],
+    extra: tuple[str, ...],
+    shown: str,
+) -> None:
+    rows = learned.with_name("rows.jsonl")
+    rows.write_text("kept\n")
+    args = ["replay", "--quiet", *TWO, *extra, str(good[1]), "--baseline", str(learned)]
+    code = main([*args, "--out", str(rows)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert f"{learned} does not fit" in err and shown in err
+    assert rows.read_text() == "kept\n"  # refused before the output was opened
+
+
+def test_a_changed_parameter_in_the_config_is_refused_naming_it(
+    good: list[Path], learned: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "pipeline.yaml"
+    config.write_text(
+        "detectors:\n  - {plugin: optimal_filter, params: {relative: true}}\n  - kurtosis\n"
+    )
+    code = main(
+        ["compare", "--quiet", "--config", str(config), str(good[1]), "--baseline", str(learned)]
+    )
+    err = capsys.readouterr().err
+    assert code == 2
+    assert f"{learned} does not fit" in err
+    assert "detector 'optimal_filter': params.relative false → true" in err
+
+
+def test_no_baseline_is_written_when_learning_cannot_finish(
+    good: list[Path], learned: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    before = learned.read_bytes()
+    args = ["replay", "--quiet", "--learn-revolutions", "500", *TWO, *map(str, good)]
+    code = main([*args, "--baseline-out", str(learned)])
+    err = capsys.readouterr().err
+    assert code == 1 and "learning period is 500 revolutions" in err
+    assert learned.read_bytes() == before
+
+
+def test_inspect_writes_the_evidence_of_the_flagged_revolutions(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--inspect DIR``: what the server would keep for a spalled gear, and its plots."""
+    files = []
+    for day, seed in ((1, 4), (8, 4)):  # day 8 of a gear spalling from day 6
+        sim = GearboxSimulator(GearboxModel(spall_onset_day=6.0), seed=seed)
+        files.append(tmp_path / f"day{day}.npy")
+        np.save(files[-1], sim.revolutions(60, float(day)).astype(np.float32).ravel())
+    out = tmp_path / "inspect"
+    code = main(
+        ["compare", *map(str, files), "--detector", "optimal_filter", "--inspect", str(out)]
+    )
+    err = capsys.readouterr().err
+    assert code == 0, err
+    records = json.loads((out / "evidence.json").read_text(encoding="utf-8"))
+    flags = [r for r in records if r["type"] == "flag"]
+    assert flags and {r["detector"] for r in flags} == {"optimal_filter"}
+    assert min(r["revolution"] for r in flags) >= 60  # all from the spalled day
+    assert (out / "trends.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert f"inspection written to {out}" in err

@@ -29,6 +29,7 @@ def frame(
     spr: int | None = None,
     raw: bytes | None = None,
     speed: float | None = None,
+    load: float | None = None,
 ) -> ingest_pb2.Frame:
     values = np.arange(SPR, dtype=np.float64) if samples is None else samples
     data = raw if raw is not None else np.asarray(values, dtype="<f4").tobytes()
@@ -39,6 +40,7 @@ def frame(
         timestamp_unix_nano=1_700_000_000_500_000_000,
         speed_rpm=speed,
         samples=data,
+        load=load,
     )
 
 
@@ -60,6 +62,22 @@ def test_speed_absent_is_none() -> None:
     result = decode(frame())
     assert isinstance(result, ValidFrame)
     assert result.speed_rpm is None
+    assert result.load is None
+
+
+@pytest.mark.parametrize("load", [0.0, -12.5, 75.0, 1e300])
+def test_a_finite_load_is_decoded_whatever_its_sign_or_size(load: float) -> None:
+    result = decode(frame(load=load))
+    assert isinstance(result, ValidFrame)
+    assert result.load == load
+
+
+def test_a_non_finite_load_loses_to_an_older_reason() -> None:
+    """The load is checked last, so a frame an older server rejected keeps its reason."""
+    f = frame(load=float("nan"))
+    f.timestamp_unix_nano = 0
+    result = decode(f)
+    assert isinstance(result, Rejection) and result.reason is RejectReason.BAD_TIMESTAMP
 
 
 @pytest.mark.parametrize(
@@ -72,6 +90,8 @@ def test_speed_absent_is_none() -> None:
         (frame(samples=np.r_[np.zeros(SPR - 1), np.nan]), None, None, RejectReason.NON_FINITE),
         (frame(samples=np.r_[np.inf, np.zeros(SPR - 1)]), None, None, RejectReason.NON_FINITE),
         (frame(speed=float("nan")), None, None, RejectReason.NON_FINITE),
+        (frame(load=float("nan")), None, None, RejectReason.NON_FINITE),
+        (frame(load=float("-inf")), None, None, RejectReason.NON_FINITE),
         (frame(5), None, 5, RejectReason.SEQUENCE_BACKWARDS),
         (frame(4), None, 5, RejectReason.SEQUENCE_BACKWARDS),
     ],
@@ -83,6 +103,8 @@ def test_speed_absent_is_none() -> None:
         "nan",
         "inf",
         "nan-speed",
+        "nan-load",
+        "inf-load",
         "sequence-repeated",
         "sequence-backwards",
     ],

@@ -1,7 +1,7 @@
 """Property-based tests of the frame decoder, the stream validator and the Hello parser.
 
 Random frames (any sizes, any bytes, NaN anywhere, any sequence, clock and
-speed) never crash the decoder: each is either a `ValidFrame` holding exactly the
+speed and load) never crash the decoder: each is either a `ValidFrame` holding exactly the
 samples sent, or a `Rejection` whose reason is the one the documented order of
 checks gives. An independent oracle states that order; the decoder must agree.
 """
@@ -82,6 +82,9 @@ def frames(draw: st.DrawFn) -> ingest_pb2.Frame:
     speed = draw(SPEEDS)
     if speed is not None:
         frame.speed_rpm = speed
+    load = draw(SPEEDS)
+    if load is not None:
+        frame.load = load
     return frame
 
 
@@ -89,6 +92,7 @@ def oracle(frame: ingest_pb2.Frame, expected: int | None, last: int | None) -> R
     """The documented order of the checks, written independently of `decode_frame`."""
     spr, data = frame.samples_per_rev, frame.samples
     speed = frame.speed_rpm if frame.HasField("speed_rpm") else None
+    load = frame.load if frame.HasField("load") else None
     stamp = frame.timestamp_unix_nano
     rules = [
         (last is not None and frame.sequence <= last, RejectReason.SEQUENCE_BACKWARDS),
@@ -101,6 +105,7 @@ def oracle(frame: ingest_pb2.Frame, expected: int | None, last: int | None) -> R
         (stamp < EARLIEST_TIMESTAMP_NS, RejectReason.BAD_TIMESTAMP),
         (stamp / 1e9 > NOW + MAX_CLOCK_AHEAD_SECONDS, RejectReason.BAD_TIMESTAMP),
         (speed is not None and not 0 < speed <= MAX_SPEED_RPM, RejectReason.BAD_SPEED),
+        (load is not None and not math.isfinite(load), RejectReason.NON_FINITE),
     ]
     for failed, reason in rules:
         if failed() if callable(failed) else failed:
@@ -134,6 +139,7 @@ def test_decoder_accepts_exactly_the_samples_or_names_the_reason(
         assert (result.asset, result.sequence) == (frame.asset, frame.sequence)
         assert result.timestamp == frame.timestamp_unix_nano / 1e9
         assert result.speed_rpm == (frame.speed_rpm if frame.HasField("speed_rpm") else None)
+        assert result.load == (frame.load if frame.HasField("load") else None)
     else:
         assert isinstance(result, Rejection)
         assert result.reason is want

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from prometheus_client import generate_latest
 
+from gearwatch.agent.source_plugins.hookspec import SourceSpec
 from gearwatch.plugins.hookspec import GearwatchSpec
 from gearwatch.plugins.kurtosis import KurtosisDetector
 from gearwatch.server.metrics import ServerMetrics
@@ -44,7 +45,13 @@ def _exposed() -> tuple[Documented, set[str]]:
     metrics = ServerMetrics(version="0.0.0")
     board = metrics.board
     slot = DetectorSlot("optimal_filter", "optimal_filter", KurtosisDetector(), 50)
-    board.ensure_asset("gearbox-01", [slot.name], revolutions=10, last_timestamp=1.7e9)
+    board.ensure_asset(
+        "gearbox-01",
+        [slot.name],
+        revolutions=10,
+        last_timestamp=1.7e9,
+        bins={slot.name: ["speed_rpm=[600,1200)"]},  # the operating-bin families' samples
+    )
     latest = {
         "cdd": 1.0,
         "score": 2.0,
@@ -90,7 +97,12 @@ def test_readme_metric_table_is_what_the_server_exposes() -> None:
 def test_every_metric_the_readme_mentions_exists_with_its_labels() -> None:
     """Names in prose (``gearwatch_x_total{asset,reason}``) as well as in the table."""
     exposed, _ = _exposed()
-    hooks = {name for name in vars(GearwatchSpec) if name.startswith("gearwatch_")}
+    hooks = {
+        name
+        for spec in (GearwatchSpec, SourceSpec)
+        for name in vars(spec)
+        if name.startswith("gearwatch_")
+    }
     text = README.read_text(encoding="utf-8")
     for name, labels in re.findall(r"`(gearwatch_[a-z_]+)(?:\{([a-z_,]*)\})?`", text):
         if name in hooks:

@@ -1,0 +1,356 @@
+"""Any program's stream: interleaved little-endian float32 from stdin, a named pipe or a socket.
+
+So that any acquisition tool can feed the agent, the ``stdin`` and ``pipe``
+sources read the plainest format there is: frames of ``channels`` float32
+values (little-endian IEEE-754), one frame per sampling instant, channel 0
+first, nothing else (no header). Where the bytes come from:
+
+``stdin``
+    The agent's standard input (``daq-tool | gearwatch agent --source stdin``).
+``pipe``
+    ``path``: a named pipe (``mkfifo``), opened for reading (it waits for a
+    writer), or a UNIX stream socket, connected to (the acquisition program
+    serves it). Any other readable file is read as it is.
+
+A read may return any number of bytes: a sample split across two reads is
+put together. The end of input (the writer closes) ends the source, and the
+agent then exits once the server has acknowledged every revolution. A
+trailing partial sample at the end, and revolutions holding NaN or infinite
+values, are left out and counted (`StreamSource.problems`, printed by the
+agent when it ends), never sent: the server would reject them anyway.
+
+How samples become revolutions is the framing's (`gearwatch.agent.stream_framing`):
+``tacho_channel`` set: between the pulse's rising edges (``framing.fs`` needed);
+else ``framing.fs`` and ``framing.rpm``: at the constant nominal speed; else
+every ``framing.samples_per_rev`` samples (encoder-clocked sampling). Each
+revolution is stamped with the time the agent read its last sample.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import os
+import socket
+import stat
+import sys
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol, cast
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gearwatch.agent.config import ConfigError
+from gearwatch.agent.source_plugins.hookspec import SourceContext
+from gearwatch.agent.source_plugins.schema import OptionError, bounds
+from gearwatch.agent.sources import MAX_BLOCK, Pacer, RevolutionBlock, Source, SourceError
+from gearwatch.agent.stream_framing import (
+    AngularCutter,
+    Cut,
+    EdgeCutter,
+    SteadyEdges,
+    StreamCutter,
+    TachoEdges,
+)
+
+__all__ = [
+    "READ_BYTES",
+    "ByteStream",
+    "Interleaved",
+    "PipeOptions",
+    "StdinOptions",
+    "StreamSource",
+    "make_cutter",
+    "open_path",
+    "pipe_source",
+    "stdin_source",
+]
+
+log = logging.getLogger(__name__)
+
+READ_BYTES = 1 << 16
+"""Bytes asked of one read: a live stream answers with what it has, up to this."""
+
+SAMPLE = np.dtype("<f4")
+
+
+class ByteStream(Protocol):
+    """Where the bytes come from: ``read`` returns up to ``size`` bytes, ``b""`` at the end."""
+
+    def read(self, size: int) -> bytes:
+        """The next bytes (at least one, unless the input has ended)."""
+        ...
+
+    def close(self) -> None:
+        """Release the input."""
+        ...
+
+
+class Interleaved:
+    """Puts interleaved float32 frames together from reads of any length.
+
+    Examples
+    --------
+    >>> frames = Interleaved(channels=2)
+    >>> data = np.arange(4, dtype="<f4").tobytes()
+    >>> frames.push(data[:5]).shape, frames.push(data[5:]).tolist()
+    ((0, 2), [[0.0, 1.0], [2.0, 3.0]])
+    """
+
+    def __init__(self, channels: int) -> None:
+        self.channels = channels
+        self._frame = SAMPLE.itemsize * channels
+        self._rest = b""
+
+    @property
+    def leftover(self) -> int:
+        """Bytes of an incomplete frame held (at the end of input: a truncated sample)."""
+        return len(self._rest)
+
+    def push(self, data: bytes) -> NDArray[np.float64]:
+        """The whole frames now available, shape ``(frames, channels)``, as float64."""
+        data = self._rest + data
+        whole = len(data) // self._frame * self._frame
+        self._rest = data[whole:]
+        values = np.frombuffer(data[:whole], dtype=SAMPLE).astype(np.float64)
+        return values.reshape(-1, self.channels)
+
+
+class _Socket:
+    """A connected UNIX stream socket as a `ByteStream`."""
+
+    def __init__(self, path: Path) -> None:
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            self._sock.connect(str(path))
+        except OSError:
+            self._sock.close()
+            raise
+
+    def read(self, size: int) -> bytes:
+        return self._sock.recv(size)
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+class _Stdin:
+    """Standard input as a `ByteStream` (``read1``: what one read gives, waiting for no more)."""
+
+    def read(self, size: int) -> bytes:
+        buffer = cast(io.BufferedIOBase, sys.stdin.buffer)  # BufferedReader, or BytesIO in tests
+        return buffer.read1(size)
+
+    def close(self) -> None:
+        """Standard input stays open: it is the process's."""
+
+
+def open_path(path: Path) -> ByteStream:
+    """Connect to a UNIX socket, or open a named pipe or file for unbuffered reads."""
+    if stat.S_ISSOCK(path.stat().st_mode):
+        return _Socket(path)
+    return open(path, "rb", buffering=0)
+
+
+class StreamSource:
+    """Revolutions from interleaved float32 read from a `ByteStream`.
+
+    Parameters
+    ----------
+    name : str
+        Names the input in messages (``stdin``, the path).
+    open_stream : callable
+        Opens the input when the first block is wanted (a named pipe waits for
+        its writer there, not when the agent is configured).
+    samples_per_rev : int
+        Columns of every block.
+    channels, channel, tacho_channel : int
+        Channels per frame, the vibration's and the pulse's (or ``None``).
+    cutter : StreamCutter
+        Turns samples into revolutions.
+    speed_rpm : float or None
+        Stamped on revolutions whose speed the cutter does not measure.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        open_stream: Callable[[], ByteStream],
+        *,
+        samples_per_rev: int,
+        channels: int,
+        channel: int,
+        tacho_channel: int | None,
+        cutter: StreamCutter,
+        speed_rpm: float | None = None,
+    ) -> None:
+        self.name = name
+        self._open = open_stream
+        self._spr = samples_per_rev
+        self._frames = Interleaved(channels)
+        self._channel = channel
+        self._tacho = tacho_channel
+        self._cutter = cutter
+        self._speed = speed_rpm
+        self._pacer = Pacer(None)
+        self.revolutions = 0
+        self.non_finite = 0
+        self.trailing_bytes = 0
+
+    @property
+    def samples_per_rev(self) -> int:
+        """Columns of every block."""
+        return self._spr
+
+    def problems(self) -> list[str]:
+        """What was left out of the input, one line each (empty if nothing)."""
+        lines = []
+        if self.non_finite:
+            lines.append(
+                f"{self.name}: {self.non_finite} revolutions with NaN or infinite samples "
+                "left out (not sent)"
+            )
+        if self.trailing_bytes:
+            lines.append(
+                f"{self.name}: the input ended inside a sample: {self.trailing_bytes} trailing "
+                f"bytes ignored (frames are {self._frames.channels} × 4 bytes)"
+            )
+        return lines
+
+    def blocks(self) -> Iterator[RevolutionBlock]:
+        """Read until the input ends, yielding the revolutions each read completes."""
+        try:
+            stream = self._open()
+        except OSError as exc:
+            raise SourceError(f"{self.name}: cannot open: {exc.strerror or exc}") from exc
+        try:
+            while data := stream.read(READ_BYTES):
+                frames = self._frames.push(data)
+                tacho = None if self._tacho is None else frames[:, self._tacho]
+                yield from self._emit(self._cutter.push(frames[:, self._channel], tacho))
+            yield from self._emit(self._cutter.finish())
+        finally:
+            stream.close()
+        self.trailing_bytes = self._frames.leftover
+        for line in self.problems():
+            log.warning("%s", line)
+        log.info(
+            "%s: input ended: %d revolutions, %d samples outside whole revolutions",
+            self.name,
+            self.revolutions,
+            self._cutter.dropped_samples,
+        )
+
+    def _emit(self, cut: Cut) -> Iterator[RevolutionBlock]:
+        rows, speeds = cut.rows, cut.speeds_rpm
+        finite = np.isfinite(rows).all(axis=1)
+        if not finite.all():
+            self.non_finite += int((~finite).sum())
+            rows = rows[finite]
+            speeds = None if speeds is None else speeds[finite]
+        for first in range(0, rows.shape[0], MAX_BLOCK):
+            part = rows[first : first + MAX_BLOCK]
+            speed = self._speed if speeds is None else speeds[first : first + MAX_BLOCK]
+            self.revolutions += part.shape[0]
+            yield RevolutionBlock(part, self._pacer.stamp(part.shape[0]), speed)
+
+
+@dataclass(frozen=True, kw_only=True)
+class StdinOptions:
+    """The ``stdin`` source's keys."""
+
+    channels: int = field(
+        default=1, metadata=bounds(minimum=1, help="interleaved float32 channels per frame")
+    )
+    channel: int = field(default=0, metadata=bounds(minimum=0, help="0-based vibration channel"))
+    tacho_channel: int | None = field(
+        default=None,
+        metadata=bounds(
+            minimum=0, help="0-based once-per-revolution pulse channel (needs framing.fs)"
+        ),
+    )
+    tacho_level: float | None = field(
+        default=None,
+        metadata=bounds(help="the pulse's rising-edge level (default: from its first 2 s)"),
+    )
+
+    def __post_init__(self) -> None:
+        if self.channel >= self.channels:
+            raise OptionError("channel", f"a channel below channels ({self.channels})")
+        if self.tacho_channel is not None and self.tacho_channel >= self.channels:
+            raise OptionError("tacho_channel", f"a channel below channels ({self.channels})")
+        if self.tacho_channel is not None and self.tacho_channel == self.channel:
+            raise OptionError("tacho_channel", "another channel than the vibration's")
+        if self.tacho_level is not None and self.tacho_channel is None:
+            raise OptionError("tacho_level", "no value without a tacho_channel")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PipeOptions(StdinOptions):
+    """The ``pipe`` source's keys: those of ``stdin``, and the path."""
+
+    path: Path = field(
+        metadata=bounds(help="a named pipe (FIFO) to read, or a UNIX socket to connect to")
+    )
+
+
+def make_cutter(options: StdinOptions, context: SourceContext) -> tuple[StreamCutter, float | None]:
+    """The cutter the framing and the options call for, and the speed to stamp (if constant)."""
+    framing = context.framing
+    spr = framing.samples_per_rev
+    if options.tacho_channel is not None:
+        if framing.fs is None:
+            raise context.error("framing.fs", "the sampling rate in Hz: a tacho channel needs it")
+        edges = TachoEdges(fs=framing.fs, level=options.tacho_level)
+        return EdgeCutter(spr, fs=framing.fs, edges=edges, measured=True), None
+    if framing.fs is not None and framing.rpm is not None:
+        steady = SteadyEdges(fs=framing.fs, rpm=framing.rpm)
+        return EdgeCutter(spr, fs=framing.fs, edges=steady, measured=False), framing.rpm
+    if framing.fs is not None:
+        raise context.error(
+            "framing.rpm",
+            "the shaft speed with framing.fs (or a tacho_channel; or no fs "
+            "for encoder-clocked samples)",
+        )
+    return AngularCutter(spr), framing.rpm
+
+
+def _stream_source(
+    name: str, open_stream: Callable[[], ByteStream], options: StdinOptions, context: SourceContext
+) -> Source:
+    cutter, speed = make_cutter(options, context)
+    return StreamSource(
+        name,
+        open_stream,
+        samples_per_rev=context.framing.samples_per_rev,
+        channels=options.channels,
+        channel=options.channel,
+        tacho_channel=options.tacho_channel,
+        cutter=cutter,
+        speed_rpm=speed,
+    )
+
+
+def stdin_source(options: StdinOptions, context: SourceContext) -> Source:
+    """The ``stdin`` source."""
+    return _stream_source("stdin", _Stdin, options, context)
+
+
+def pipe_source(options: PipeOptions, context: SourceContext) -> Source:
+    """The ``pipe`` source: ``path`` must exist when the agent starts (a FIFO or a socket)."""
+    path = options.path
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        raise ConfigError(
+            f"{context.origin}: source.path: expected a named pipe or UNIX socket, got "
+            f"{str(path)!r} ({exc.strerror or exc})"
+        ) from None
+    if stat.S_ISDIR(mode):
+        raise ConfigError(
+            f"{context.origin}: source.path: expected a named pipe or UNIX socket, got the "
+            f"folder {str(path)!r}"
+        )
+    return _stream_source(str(path), lambda: open_path(path), options, context)
