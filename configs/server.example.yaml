@@ -91,8 +91,9 @@ default_pipeline:
   #   plugin: registered detector name (`gearwatch plugins` lists them)
   #   params: the detector's parameters
   # gear_health (the fused gear indicators; README, "Gear diagnostics")
-  # runs without a tooth count on the indicators that need none; give it the
-  # tooth count of the monitored gear where you know it:
+  # reads the tooth count of the monitored gear from its first learning
+  # window (teeth: auto; without a clear mesh it runs the indicators that need
+  # none, and logs which); give the count where you know it:
   #   - {plugin: gear_health, params: {teeth: 20}}
   # The shipped GearToothFault alert pages on optimal_filter and gear_health.
   detectors:

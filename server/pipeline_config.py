@@ -103,8 +103,9 @@ DEFAULT_PIPELINE = PipelineConfig(
 
 The optimal filter is the default detector (the paper's method, and what the
 shipped alert was written for); ``gear_health`` runs beside it with its
-default parameters (no tooth count: the indicators that need none), and the
-shipped ``GearToothFault`` alert pages on either.
+default parameters (``teeth: auto``: the tooth count read from the first
+learning window's TSA, or the indicators that need none when it shows no clear
+mesh), and the shipped ``GearToothFault`` alert pages on either.
 """
 
 COMPARE_PIPELINE = PipelineConfig(

@@ -33,6 +33,15 @@ orders), ``tsa_crest`` and ``tsa_kurtosis``. With ``teeth``, ``fm4`` and
 ``m6a`` see the difference signal proper, and ``residual_kurtosis`` (NA4's
 numerator over its own variance: scale-free), ``energy_ratio``,
 ``sideband_level`` and ``fm0`` join.
+
+**Why ``teeth: auto`` by default.** Without the mesh order the difference
+signal still holds the mesh, which dominates every indicator, and detection
+is weak (on the simulator: first alarm day 7–12 or never over seeds 0–9,
+against day 6 on every seed with the count). The count is often unknown
+where the sensor is installed, while every gear writes its mesh comb into
+the TSA; `~gearwatch.plugins.gear_detectors.teeth_probe` reads it from the
+first learning window and falls back to the set without teeth when the comb
+is not clear (`~gearwatch.plugins.gear.mesh_estimate` answers only then).
 """
 
 from __future__ import annotations
@@ -48,7 +57,8 @@ from gearwatch.plugins.base import Scores, ThresholdedDetector
 from gearwatch.plugins.detector import Block, StateError
 from gearwatch.plugins.false_alarm import FalseAlarmPolicy
 from gearwatch.plugins.gear_detectors.indicators import DEFAULT_HOP, DEFAULT_WINDOW
-from gearwatch.plugins.gear_detectors.stream import NEED_TEETH, IndicatorStream
+from gearwatch.plugins.gear_detectors.stream import NEED_TEETH, IndicatorStream, check_int
+from gearwatch.plugins.gear_detectors.teeth_probe import AUTO, TeethProbe
 from gearwatch.plugins.state_codec import decode_vector
 from gearwatch.plugins.threshold import Threshold
 
@@ -158,8 +168,17 @@ class GearHealthDetector(ThresholdedDetector):
         Compute the indicators every ``hop`` revolutions (the ones between
         repeat the last score); learning computes at every revolution once
         the window is full (the first ``window − 1`` are pending).
-    teeth : int or None
-        Tooth count of the gear on the monitored shaft.
+    teeth : int, ``"auto"`` or None
+        Tooth count of the gear on the monitored shaft. ``"auto"`` (the
+        default: a sound first choice on an unknown gearbox) reads it
+        from the TSA of the first ``window`` learning revolutions
+        (`~gearwatch.plugins.gear_detectors.teeth_probe`; with ``indicators``
+        given it means None): the mesh-dependent
+        indicators join when the TSA shows a clear mesh comb, else the set is
+        that of None; `teeth_` and the info log say which. None runs the
+        indicators that need no tooth count (recordings that are already
+        synchronous averages or residuals, a TSA whose mesh is not the
+        concern).
     shaft_harmonics, sidebands : int
         As in `~gearwatch.plugins.gear.gear_signals`.
 
@@ -177,11 +196,52 @@ class GearHealthDetector(ThresholdedDetector):
         indicators: Sequence[str] | None = None,
         window: int = DEFAULT_WINDOW,
         hop: int = DEFAULT_HOP,
-        teeth: int | None = None,
+        teeth: int | str | None = AUTO,
         shaft_harmonics: int = 10,
         sidebands: int = 1,
     ) -> None:
         super().__init__()
+        if teeth == AUTO and indicators is not None:
+            teeth = None  # a chosen set is computed as chosen: give teeth for the mesh ones
+        self.window, self.hop, self.teeth = window, hop, teeth
+        self.shaft_harmonics, self.sidebands = shaft_harmonics, sidebands
+        self.indicators: list[str] = []
+        self._stream: IndicatorStream | None = None
+        self._probe: TeethProbe | None = None
+        if teeth == AUTO:
+            check_int("window", window, minimum=1)
+            check_int("shaft_harmonics", shaft_harmonics, minimum=0)
+            self._probe = TeethProbe(window=window, shaft_harmonics=shaft_harmonics)
+        else:
+            if isinstance(teeth, str):
+                raise ValueError(
+                    f"gear_health: teeth must be an integer, null or 'auto', got {teeth!r}"
+                )
+            self._build(indicators, teeth)
+        self.set_threshold_policy(FalseAlarmPolicy(pfa=DEFAULT_PFA))
+        self._learning: list[list[float]] = []
+        self.na4_variance_: float | None = None
+        self.location_: NDArray[np.float64] | None = None
+        self.scale_: NDArray[np.float64] | None = None
+        self.precision_: NDArray[np.float64] | None = None
+        self.shrinkage_: float | None = None
+
+    def params(self) -> dict[str, Any]:
+        """As the base class; with ``teeth: auto`` the indicator set is not a parameter.
+
+        It is what the probe found (state, not configuration), so the
+        parameters say ``indicators: None``, as configured, before and after.
+        """
+        params = super().params()
+        return {**params, "indicators": None} if self.teeth == AUTO else params
+
+    @property
+    def teeth_(self) -> int | None:
+        """The tooth count in use: the configured one, or what ``teeth: auto`` found (or None)."""
+        return None if self._stream is None else self._stream.teeth
+
+    def _build(self, indicators: Sequence[str] | None, teeth: int | None) -> None:
+        """Check the indicator set for ``teeth`` and build the stream that computes it."""
         chosen = default_indicators(teeth) if indicators is None else tuple(indicators)
         if isinstance(indicators, str) or not chosen or len(set(chosen)) != len(chosen):
             raise ValueError(
@@ -204,24 +264,23 @@ class GearHealthDetector(ThresholdedDetector):
         try:
             self._stream = IndicatorStream(
                 dict.fromkeys(raw),
-                window=window,
-                hop=hop,
+                window=self.window,
+                hop=self.hop,
                 teeth=teeth,
-                shaft_harmonics=shaft_harmonics,
-                sidebands=sidebands,
+                shaft_harmonics=self.shaft_harmonics,
+                sidebands=self.sidebands,
             )
         except ValueError as exc:
             raise ValueError(f"gear_health: {exc}") from None
         self.indicators = list(chosen)
-        self.window, self.hop, self.teeth = window, hop, teeth
-        self.shaft_harmonics, self.sidebands = shaft_harmonics, sidebands
-        self.set_threshold_policy(FalseAlarmPolicy(pfa=DEFAULT_PFA))
-        self._learning: list[list[float]] = []
-        self.na4_variance_: float | None = None
-        self.location_: NDArray[np.float64] | None = None
-        self.scale_: NDArray[np.float64] | None = None
-        self.precision_: NDArray[np.float64] | None = None
-        self.shrinkage_: float | None = None
+
+    def _ready(self) -> IndicatorStream:
+        """The stream; before ``teeth: auto`` has resolved there is none to score with."""
+        if self._stream is None:
+            raise ValueError(
+                f"gear_health: teeth auto: the first {self.window} revolutions are not in yet"
+            )
+        return self._stream
 
     def _vectors(self, values: Mapping[str, NDArray[np.float64]]) -> NDArray[np.float64]:
         """The indicator vectors (rows × k) in ``indicators`` order, NA4* from its moments."""
@@ -249,10 +308,24 @@ class GearHealthDetector(ThresholdedDetector):
     # -- the contract ------------------------------------------------------------------
 
     def learn_block(self, block: Block) -> None:
-        """Update the TSA; keep the raw indicator values of every learning revolution."""
-        values, _ = self._stream.update(block, hop=1)
-        names = self._stream.names
-        self._learning.extend(np.stack([values[n] for n in names], axis=1).tolist())
+        """Update the TSA; keep the raw indicator values of every learning revolution.
+
+        With ``teeth: auto`` the first ``window`` revolutions are held until
+        their TSA names the mesh order, then learned on as if it had been given.
+        """
+        if self._probe is not None and not self._probe.resolved:
+            window, block = self._probe.take(np.asarray(block, dtype=np.float64))
+            if window is None:
+                return
+            self._build(None, self._probe.teeth)
+            self._learn_rows(window)
+        if block.shape[0]:
+            self._learn_rows(block)
+
+    def _learn_rows(self, block: NDArray[np.float64]) -> None:
+        stream = self._ready()
+        values, _ = stream.update(block, hop=1)
+        self._learning.extend(np.stack([values[n] for n in stream.names], axis=1).tolist())
 
     def _fit(self, vectors: NDArray[np.float64], revolutions: int) -> None:
         """Standardisation and shrinkage covariance from finite learning vectors."""
@@ -276,7 +349,7 @@ class GearHealthDetector(ThresholdedDetector):
         windows finds them closer than it will find the next healthy ones,
         and S_d comes out low). The model kept is fitted on all of them.
         """
-        names = self._stream.names
+        names = self._ready().names
         raw = np.array(self._learning, dtype=np.float64).reshape(-1, len(names))
         values = {n: raw[:, i] for i, n in enumerate(names)}
         finite = np.isfinite(raw).all(axis=1)
@@ -303,7 +376,7 @@ class GearHealthDetector(ThresholdedDetector):
         _log.info(
             "gear_health: fused %s (teeth %s) over %d learning windows, shrinkage %.2f",
             ", ".join(self.indicators),
-            self.teeth,
+            self.teeth_ if self.teeth != AUTO else f"auto: {self.teeth_}",
             count,
             self.shrinkage_,
         )
@@ -311,7 +384,7 @@ class GearHealthDetector(ThresholdedDetector):
 
     def score_block(self, block: Block) -> Scores:
         """d²/k per revolution, each indicator's value as an extra."""
-        values, _ = self._stream.update(block)
+        values, _ = self._ready().update(block)
         vectors = self._vectors(values)
         extras = {n: vectors[:, i] for i, n in enumerate(self.indicators)}
         return self._distance(vectors), extras
@@ -337,6 +410,8 @@ class GearHealthDetector(ThresholdedDetector):
         and ``z`` (its robust z of step 2): the indicator with the largest
         |z| is the one that moved the score, which the score alone does not say.
         """
+        if self._stream is None:
+            return None
         evidence = self._stream.evidence()
         if evidence is None:
             return None
@@ -363,14 +438,16 @@ class GearHealthDetector(ThresholdedDetector):
                 "na4_variance": self.na4_variance_,
             }
         return {
+            "teeth_probe": None if self._probe is None else self._probe.state_dict(),
             "indicators": list(self.indicators),
-            "stream": self._stream.state_dict(),
+            "stream": None if self._stream is None else self._stream.state_dict(),
             "learning": [[v if np.isfinite(v) else None for v in row] for row in self._learning],
             "fitted": fitted,
         }
 
     def restore_model(self, state: Mapping[str, Any]) -> None:
         """Restore `model_state` output; another indicator set is refused."""
+        self._restore_probe(state.get("teeth_probe"))
         k = len(self.indicators)
         try:
             if list(state["indicators"]) != self.indicators:
@@ -381,7 +458,8 @@ class GearHealthDetector(ThresholdedDetector):
                 [float("nan") if v is None else float(v) for v in row] for row in state["learning"]
             ]
             fitted = state["fitted"]
-            self._stream.restore(state["stream"])
+            if self._stream is not None:
+                self._stream.restore(state["stream"])
             if fitted is None:
                 self.location_ = self.scale_ = self.precision_ = None
                 self.shrinkage_ = self.na4_variance_ = None
@@ -400,3 +478,18 @@ class GearHealthDetector(ThresholdedDetector):
                 raise
             raise StateError(f"gear_health: model state is incomplete: {exc}") from exc
         self._learning = learning
+
+    def _restore_probe(self, probe: Any) -> None:
+        """``teeth: auto``: the probe's state, and the stream for the teeth it resolved to."""
+        if (probe is None) != (self._probe is None):
+            raise StateError(
+                "gear_health: the state was learned with "
+                f"{'teeth: auto' if probe is not None else 'a fixed tooth count'}, "
+                f"the detector has teeth {self.teeth!r}"
+            )
+        if self._probe is None:
+            return
+        self._probe.restore(probe)
+        self._stream, self.indicators = None, []
+        if self._probe.resolved:
+            self._build(None, self._probe.teeth)

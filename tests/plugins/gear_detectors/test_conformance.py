@@ -19,7 +19,8 @@ FACTORIES: dict[str, Callable[[], Detector]] = {
 FACTORIES["fm4_no_teeth"] = lambda: INDICATOR_DETECTORS[1](window=4, hop=2)
 FACTORIES["na4_running"] = lambda: INDICATOR_DETECTORS[4](window=4, hop=2, na4_running=True)
 FACTORIES["gear_health"] = lambda: GearHealthDetector(window=4, hop=2, teeth=16)
-FACTORIES["gear_health_no_teeth"] = lambda: GearHealthDetector(window=4, hop=2)
+FACTORIES["gear_health_no_teeth"] = lambda: GearHealthDetector(window=4, hop=2, teeth=None)
+FACTORIES["gear_health_auto"] = lambda: GearHealthDetector(window=4, hop=2, teeth="auto")
 FACTORIES["gear_health_na4"] = lambda: GearHealthDetector(
     window=4, hop=2, teeth=16, indicators=["fm4", "na4", "tsa_rms"]
 )

@@ -56,6 +56,12 @@ def test_spall_alarms_by_day_7_and_not_before_day_6() -> None:
         assert first is not None and 6 <= first <= 7, (seed, fractions)
 
 
+def test_the_default_finds_the_pinion_and_alarms_as_with_its_count() -> None:
+    """``teeth`` defaults to ``auto``: on the simulator it reads 20 and decides as teeth 20."""
+    for seed in (0, 5):
+        assert _days(GearboxModel(), seed) == _days(GearboxModel(), seed, teeth=20)
+
+
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 def test_slow_gain_drift_changes_nothing(sign: float) -> None:
     """Every default indicator is a ratio: a ±2 % drift gives the same decisions as none."""
@@ -71,7 +77,7 @@ def test_slow_gain_drift_changes_nothing(sign: float) -> None:
 
 def test_no_teeth_runs_and_reports_its_indicators(caplog: pytest.LogCaptureFixture) -> None:
     simulator = GearboxSimulator(GearboxModel(spall_onset_day=None), seed=0)
-    detector = GearHealthDetector()
+    detector = GearHealthDetector(teeth=None)
     detector.learn(simulator.revolutions(PER_DAY, 1.0))
     with caplog.at_level("INFO"):
         learned = detector.finish_learning()
