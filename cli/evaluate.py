@@ -4,7 +4,10 @@ Reads the data sets from ``--data`` (default ``$GEARWATCH_SHARED_DATA``, else
 ``../shared/data`` from the current folder), replays every case, and writes
 ``README.md`` with tables and PNG figures to the folder ``OUT`` it is given
 (the repository's own report is ``gearwatch evaluate docs/evaluation``, run
-from the checkout). Progress goes to stderr. A data set whose folder is
+from the checkout). Every registered built-in detector is compared, each at
+its own default threshold policy, and the simulated bench runs ten seeds
+(about a minute and a half in all on two cores; ``--quick`` takes a slice).
+Progress, one line per case, goes to stderr. A data set whose folder is
 missing is skipped with a note in the report, unless it was asked for with
 ``--only``, which makes it an error.
 
@@ -17,6 +20,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -97,6 +101,7 @@ def _run(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(f"gearwatch evaluate: {line}", file=sys.stderr, flush=True)
 
+    start = time.perf_counter()
     root = args.data or default_data_dir()
     try:
         pyplot()
@@ -111,5 +116,8 @@ def _run(args: argparse.Namespace) -> int:
     except (DataMissingError, RecordingError, PlotUnavailableError) as exc:
         print(f"gearwatch evaluate: error: {exc}", file=sys.stderr)
         return 2
-    progress(f"report written to {path} ({evaluation.seconds:.0f} s)")
+    progress(
+        f"report written to {path} (replays {evaluation.seconds:.0f} s, "
+        f"{time.perf_counter() - start:.0f} s in all)"
+    )
     return 0

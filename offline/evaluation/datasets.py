@@ -7,6 +7,15 @@ learning period, which detectors run, and what is known about each record
 from the data sets' own ``SOURCE.md`` files; the numbers are not tuned to the
 detectors' results.
 
+Which detectors run where follows what each data set states. The TSA
+detectors (``gear_health``, the single indicators, ``optimal_filter_residual``)
+take ``teeth``, the tooth count of the gear on the framed shaft, where the data
+set gives one: the simulated bench's pinion (20), SpectraQuest's pinion (32,
+as its SOURCE.md infers it). The bearing rigs (FEMTO, CWRU) have no gear:
+those detectors run without ``teeth`` (on the shaft orders alone), and the
+indicators defined only about a mesh order (`NEED_TEETH`) are not run and are
+reported as n/a.
+
 The cepstrum baseline scores the difference of two gears' shaft-period
 quefrency peaks. A bearing test rig has one shaft and no mating gear, and its
 defect periods are non-integer fractions of a revolution that slip against
@@ -35,6 +44,13 @@ from gearwatch.server.pipeline_config import DetectorSpec
 __all__ = [
     "DATASETS",
     "DETECTORS",
+    "NEED_TEETH",
+    "SIM_DRIFT_GROUPS",
+    "SIM_SEEDS",
+    "SIM_SPALL_GROUP",
+    "SIM_TWIN_GROUP",
+    "SIM_VARIANTS",
+    "TSA_DETECTORS",
     "Case",
     "Condition",
     "DataMissingError",
@@ -47,8 +63,51 @@ __all__ = [
     "spectraquest",
 ]
 
-DETECTORS = ("optimal_filter", "optimal_filter_relative", "kurtosis", "cepstrum")
-"""Every detector the evaluation compares, in report order."""
+DETECTORS = (
+    "optimal_filter",
+    "optimal_filter_relative",
+    "optimal_filter_residual",
+    "rms",
+    "kurtosis",
+    "cepstrum",
+    "gear_health",
+    "gear_health_default",
+    "fm0",
+    "fm4",
+    "m6a",
+    "m8a",
+    "na4",
+    "nb4",
+    "energy_ratio",
+    "sideband_level",
+    "tsa_rms",
+    "tsa_crest",
+    "tsa_kurtosis",
+)
+"""Every detector the evaluation compares, in report order. Each is its registered plugin
+under its own name, but for two labels: ``optimal_filter_relative`` (the optimal filter with
+``relative: true``) and ``gear_health_default`` (``gear_health`` with every parameter at its
+default, whatever the data set states, as it would run on an unknown gearbox)."""
+
+TSA_DETECTORS = (
+    "optimal_filter_residual",
+    "gear_health",
+    "fm0",
+    "fm4",
+    "m6a",
+    "m8a",
+    "na4",
+    "nb4",
+    "energy_ratio",
+    "sideband_level",
+    "tsa_rms",
+    "tsa_crest",
+    "tsa_kurtosis",
+)
+"""Detectors on the synchronous average, given ``teeth`` where the data set states it."""
+
+NEED_TEETH = frozenset({"fm0", "nb4", "energy_ratio", "sideband_level"})
+"""Indicators defined only about the mesh order: not run without a tooth count."""
 
 DATASETS = ("femto", "cwru", "spectraquest", "simulated")
 """Data set keys, as ``gearwatch evaluate --only`` takes them."""
@@ -89,6 +148,8 @@ class Case:
     learn_revolutions: int
     """The first revolutions of the case, learned on as healthy."""
     detectors: tuple[DetectorSpec, ...]
+    group: str = ""
+    """Cases of one group are alike but for a seed (the simulated sweep) and are pooled."""
 
 
 @dataclass(frozen=True)
@@ -105,28 +166,58 @@ class DataSet:
 def compared_detectors(
     *, pinion_teeth: int | None = None, wheel_teeth: int | None = None, window: int = 4
 ) -> tuple[DetectorSpec, ...]:
-    """The compared detectors, all with the default (data-derived) f_m.
+    """The compared detectors, each with its default parameters and threshold policy.
+
+    Every detector keeps its own default policy: the paper's max · f_m with the
+    data-derived f_m for most, ``false_alarm`` (pfa 1e-3) for ``gear_health``.
+    Nothing here is set from a data set's labels. ``gear_health`` is given the
+    stated tooth count, or ``teeth: null`` where there is no gear;
+    ``gear_health_default`` is the same plugin with no parameter at all.
 
     Parameters
     ----------
-    pinion_teeth, wheel_teeth : int or None
-        Teeth counts for the cepstrum; ``None`` (bearing data) leaves the
-        cepstrum out.
+    pinion_teeth : int or None
+        Teeth of the gear on the framed shaft: the TSA detectors' ``teeth``
+        and the cepstrum's pinion. ``None`` (bearing data) runs the TSA
+        detectors without it, leaves out `NEED_TEETH` and the cepstrum.
+    wheel_teeth : int or None
+        Teeth of the mating gear, for the cepstrum only.
     window : int
         Cepstrum window in revolutions of the framed shaft.
+
+    Examples
+    --------
+    >>> names = [d.name for d in compared_detectors()]
+    >>> "gear_health" in names, "fm0" in names, "cepstrum" in names
+    (True, False, False)
+    >>> [d.params for d in compared_detectors() if d.plugin == "gear_health"]
+    [{'teeth': None}, {}]
+    >>> len(compared_detectors(pinion_teeth=20, wheel_teeth=21)) == len(DETECTORS)
+    True
     """
-    specs = [
-        DetectorSpec("optimal_filter", "optimal_filter"),
-        DetectorSpec("optimal_filter_relative", "optimal_filter", {"relative": True}),
-        DetectorSpec("kurtosis", "kurtosis"),
-    ]
-    if pinion_teeth is not None and wheel_teeth is not None:
-        params = {
-            "pinion_teeth": pinion_teeth,
-            "wheel_teeth": wheel_teeth,
-            "window_revolutions": window,
-        }
-        specs.append(DetectorSpec("cepstrum", "cepstrum", params))
+    teeth = {} if pinion_teeth is None else {"teeth": pinion_teeth}
+    specs = []
+    for name in DETECTORS:
+        if name in NEED_TEETH and pinion_teeth is None:
+            continue
+        if name == "optimal_filter_relative":
+            specs.append(DetectorSpec(name, "optimal_filter", {"relative": True}))
+        elif name == "cepstrum":
+            if pinion_teeth is None or wheel_teeth is None:
+                continue
+            params = {
+                "pinion_teeth": pinion_teeth,
+                "wheel_teeth": wheel_teeth,
+                "window_revolutions": window,
+            }
+            specs.append(DetectorSpec(name, name, params))
+        elif name == "gear_health":
+            # stated or explicitly none (a bearing rig): never left to its default
+            specs.append(DetectorSpec(name, name, {"teeth": pinion_teeth}))
+        elif name == "gear_health_default":
+            specs.append(DetectorSpec(name, "gear_health"))
+        else:
+            specs.append(DetectorSpec(name, name, teeth if name in TSA_DETECTORS else {}))
     return tuple(specs)
 
 
@@ -333,36 +424,66 @@ def spectraquest(
 
 SIM_DAYS = 12
 SIM_REVOLUTIONS_PER_DAY = 50
-SIM_SEED = 0
+SIM_SEEDS = tuple(range(10))
+"""The seed sweep: one run of every variant per seed."""
 SIM_SPALL_DAY = 6.0
+SIM_DRIFT = 0.02
+"""The drifting twins' gain settles at ±2 % (the issue's "slow drift of gain")."""
+SIM_DRIFT_PER_DAY = 0.004
+"""Their initial drift rate: ±1.8 % by day 12 (the default bench drifts +0.1 %/day to 1.5 %)."""
+
+SIM_SPALL_GROUP = "spall from day 6"
+SIM_TWIN_GROUP = "healthy twin"
+SIM_DRIFT_GROUPS = ("gain drift +2 %", "gain drift −2 %")
+
+SIM_VARIANTS: dict[str, GearboxModel] = {
+    SIM_SPALL_GROUP: GearboxModel(spall_onset_day=SIM_SPALL_DAY),
+    SIM_TWIN_GROUP: GearboxModel(spall_onset_day=None),
+    SIM_DRIFT_GROUPS[0]: GearboxModel(
+        spall_onset_day=None, drift_per_day=SIM_DRIFT_PER_DAY, drift_limit=SIM_DRIFT
+    ),
+    SIM_DRIFT_GROUPS[1]: GearboxModel(
+        spall_onset_day=None, drift_per_day=-SIM_DRIFT_PER_DAY, drift_limit=-SIM_DRIFT
+    ),
+}
+"""The simulated runs of one seed, by group name. The same seed gives every variant the
+same noise, so a twin differs from the spall run only by the spall, and a drifting twin
+from the healthy twin only by its gain."""
 
 
-def simulated(workdir: Path, *, seed: int = SIM_SEED) -> DataSet:
-    """The simulated CETIM-like bench, 12 days with a spall from day 6, and its healthy twin.
+def simulated(workdir: Path, *, seeds: Sequence[int] = SIM_SEEDS) -> DataSet:
+    """The simulated CETIM-like bench: per seed a spall from day 6 and three healthy twins.
+
+    The twins: the bench's own slow gain drift (+0.1 %/day, settling at
+    +1.5 %), and drifts settling at +2 % and −2 %.
 
     Parameters
     ----------
     workdir : pathlib.Path
         Where the daily recordings are written (a temporary folder).
-    seed : int
-        Simulator seed (the same for both runs, so they differ only by the spall).
+    seeds : sequence of int
+        Simulator seeds.
     """
     cases = []
-    for name, onset in (("spall from day 6", SIM_SPALL_DAY), ("healthy twin", None)):
-        model = GearboxModel(spall_onset_day=onset)
-        out = workdir / ("faulty" if onset else "healthy")
-        paths = write_run(out, model, days=SIM_DAYS, revolutions=SIM_REVOLUTIONS_PER_DAY, seed=seed)
-        framing = Framing(samples_per_rev=model.samples_per_rev)
-        records = tuple(
-            Record(f"day {day:02d}", path, framing, _sim_condition(day, onset))
-            for day, path in enumerate(paths, start=1)
-        )
-        detectors = compared_detectors(
-            pinion_teeth=model.pinion_teeth, wheel_teeth=model.wheel_teeth
-        )
-        cases.append(Case(name, records, SIM_REVOLUTIONS_PER_DAY, detectors))
+    for seed in seeds:
+        for index, (group, model) in enumerate(SIM_VARIANTS.items()):
+            out = workdir / f"seed{seed:02d}-{index}"
+            paths = write_run(
+                out, model, days=SIM_DAYS, revolutions=SIM_REVOLUTIONS_PER_DAY, seed=seed
+            )
+            framing = Framing(samples_per_rev=model.samples_per_rev)
+            records = tuple(
+                Record(f"day {day:02d}", path, framing, _sim_condition(day, model))
+                for day, path in enumerate(paths, start=1)
+            )
+            detectors = compared_detectors(
+                pinion_teeth=model.pinion_teeth, wheel_teeth=model.wheel_teeth
+            )
+            name = f"{group}, seed {seed}"
+            cases.append(Case(name, records, SIM_REVOLUTIONS_PER_DAY, detectors, group=group))
     return DataSet("simulated", "Simulated CETIM-like bench", None, tuple(cases))
 
 
-def _sim_condition(day: int, onset: float | None) -> Condition:
+def _sim_condition(day: int, model: GearboxModel) -> Condition:
+    onset = model.spall_onset_day
     return Condition.FAULTY if onset is not None and day >= onset else Condition.HEALTHY

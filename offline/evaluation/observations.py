@@ -1,9 +1,12 @@
 """The report's findings: sentences that quote the numbers, computed like the tables.
 
 Each finding states a measured fact (an alarm record, a flagged share, a
-correlation) and, where the evidence supports one, the reason. The reasons are
-the evaluation's reading of the numbers, and say so; the numbers are
-recomputed on every run, so the text cannot drift from the tables.
+correlation) for whichever detectors ran, and, where the evidence supports
+one, the reason; the reasons are the evaluation's reading of the numbers, and
+say so. The numbers are recomputed on every run, so the text cannot drift
+from the tables, and no sentence names a detector that is not selected by a
+rule stated here or in `verdicts`: a detector's standing is whatever the rules
+give it, the recommended one's included.
 """
 
 from __future__ import annotations
@@ -12,318 +15,431 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from gearwatch.offline.evaluation.datasets import DETECTORS, FEMTO_SECONDS_PER_RECORD, Condition
+from gearwatch.offline.evaluation.datasets import (
+    SIM_DAYS,
+    SIM_DRIFT_GROUPS,
+    SIM_SPALL_GROUP,
+    SIM_TWIN_GROUP,
+    SIM_VARIANTS,
+    Condition,
+)
+from gearwatch.offline.evaluation.metrics import (
+    AIM_HEALTHY_RATE,
+    QUIET,
+    STRONG,
+    DetectorSummary,
+    detector_order,
+    detector_summaries,
+    flagged_before_doubling,
+    gain_response,
+    level_tracking,
+    scorecard,
+)
 from gearwatch.offline.evaluation.runner import CaseResult
-from gearwatch.offline.evaluation.scoring import FalseAlarms
+from gearwatch.offline.evaluation.scoring import ALARM_FRACTION
+from gearwatch.offline.evaluation.sections import groups
 from gearwatch.offline.evaluation.suite import Evaluation
 from gearwatch.offline.evaluation.summaries import (
-    FM_SETTINGS,
-    LifeSummary,
-    Separability,
+    PFA_SETTINGS,
+    FalseAlarmRow,
+    Stretch,
     false_alarm_rows,
     flagged_table,
     healthy_records,
     healthy_stretches,
+    labelled,
     life_summary,
     separability,
 )
+from gearwatch.offline.evaluation.tables import pct, rate, signed_pct
+from gearwatch.offline.evaluation.verdicts import wins_and_losses, wins_rules
 
-__all__ = ["level_tracking", "observations"]
+__all__ = [
+    "GAIN_MOVE",
+    "LEVEL_RHO",
+    "RECOMMENDED",
+    "observations",
+    "wins_rules",
+]
 
-
-def level_tracking(result: CaseResult, detector: str) -> tuple[float, float]:
-    """Slope and correlation of log(median score) on log(RMS²) across the monitored records.
-
-    A slope near 1 with a correlation near 1 means the score is, in effect,
-    the signal's power: it rises with the level, whatever the cause.
-    """
-    trace = result.traces[detector]
-    records = [i for i, s in enumerate(trace.scores) if s.size]
-    power = np.log(result.rms[records] ** 2)
-    score = np.log([float(np.median(trace.scores[i])) for i in records])
-    slope = float(np.polyfit(power, score, 1)[0])
-    return slope, float(np.corrcoef(power, score)[0, 1])
-
-
-def _pct(value: float) -> str:
-    return f"{100 * value:.0f} %"
+RECOMMENDED = "gear_health"
+"""The detector the README recommends for gearboxes: the findings say where it loses too."""
+LEVEL_RHO = 0.9
+"""A score whose log follows log RMS² with ρ ≥ this is, in effect, a level detector."""
+GAIN_MOVE = 0.01
+"""A score moved by this share or more by a gain drift responds to the gain."""
 
 
-def _when(life: LifeSummary, name: str) -> str:
-    alarm = life.alarms.get(name)
-    if alarm is None:
-        return f"`{name}` never"
-    early = float(np.median(life.rms[: life.learning_records]))
-    text = f"`{name}` record {life.records[alarm]} (RMS {life.rms[alarm] / early:.2f}× early"
-    if life.rms_doubling is None:
-        return text + ")"
-    minutes = (
-        (int(life.records[life.rms_doubling]) - int(life.records[alarm]))
-        * FEMTO_SECONDS_PER_RECORD
-        / 60.0
+def _span(values: Sequence[int]) -> str:
+    """``35`` or ``35–85``."""
+    low, high = min(values), max(values)
+    return str(low) if low == high else f"{low}–{high}"
+
+
+def _names(names: Sequence[str]) -> str:
+    return ", ".join(f"`{n}`" for n in names) or "none"
+
+
+# -- where each detector wins and loses ---------------------------------------------------
+def _wins_table(evaluation: Evaluation) -> list[str]:
+    rows = wins_and_losses(evaluation)
+    lines = [
+        "- **Where each detector wins and loses**, by the fixed rules of *Method and "
+        "definitions* (neither: in between, or not run):",
+        "",
+        "  | detector | wins | loses |",
+        "  |---|---|---|",
+    ]
+    for name, wins, losses in rows:
+        lines.append(f"  | `{name}` | {', '.join(wins) or '—'} | {', '.join(losses) or '—'} |")
+    lines.append("")
+    return lines
+
+
+# -- the aims -----------------------------------------------------------------------------
+
+
+def _aims(evaluation: Evaluation) -> list[str]:
+    cards = scorecard(evaluation.results)
+    met = [c.detector for c in cards if c.met]
+    lines = [
+        f"- **Against the aims** (the scorecard below): every measurable aim is met by "
+        f"{_names(met)}."
+    ]
+    lines.extend(_caveats(evaluation, met))
+    mine = next((c for c in cards if c.detector == RECOMMENDED), None)
+    if mine is not None:
+        aims = {
+            "alarm on the simulated spall no later than `rms` and `kurtosis`": mine.early_simulated,
+            "alarm on the FEMTO bearings no later than them": mine.early_femto,
+            "under 1 % of labelled-healthy revolutions flagged": mine.healthy,
+            "no sustained alarm under a ±2 % gain drift": mine.drift,
+        }
+        good = [f"{k} ({a.text})" for k, a in aims.items() if a.met]
+        bad = [f"{k} ({a.text})" for k, a in aims.items() if a.met is False]
+        lines.append(
+            f"- `{RECOMMENDED}` (the detector the README recommends for gearboxes) meets: "
+            f"{'; '.join(good) or 'none'}. It misses: {'; '.join(bad) or 'none'}."
+        )
+    return lines
+
+
+def _caveats(evaluation: Evaluation, met: Sequence[str]) -> list[str]:
+    """For each detector meeting every aim: whether it is a level detector, responds to gain."""
+    femto = evaluation.results.get("femto", ())
+    by_group = groups(evaluation.results.get("simulated", ()))
+    lines = []
+    for name in met:
+        notes = []
+        rhos = [level_tracking(r, name)[1] for r in femto if name in r.traces]
+        if rhos and all(rho >= LEVEL_RHO for rho in rhos):
+            listed = ", ".join(f"{rho:.2f}" for rho in rhos)
+            notes.append(f"on FEMTO it is a level detector (ρ {listed} with log RMS²)")
+        drift = [g for g in SIM_DRIFT_GROUPS if g in by_group]
+        if SIM_TWIN_GROUP in by_group and drift:
+            twins = by_group[SIM_TWIN_GROUP]
+            ratios = [gain_response(twins, by_group[g], name) for g in drift]
+            if any(abs(r - 1.0) >= GAIN_MOVE for r in ratios if np.isfinite(r)):
+                moved = " / ".join(signed_pct(r - 1) for r in ratios)
+                gains = " / ".join(signed_pct(_gain(g) - 1) for g in drift)
+                notes.append(
+                    f"its score moves {moved} under a gain change of {gains}: it passes the "
+                    "drift on its threshold's margin"
+                )
+        if notes:
+            lines.append(f"  - `{name}`, read with care: {'; '.join(notes)}.")
+    return lines
+
+
+# -- per data set --------------------------------------------------------------------------
+
+
+def _simulated(results: Sequence[CaseResult]) -> list[str]:
+    by_group = groups(results)
+    lines = []
+    spall = by_group.get(SIM_SPALL_GROUP, [])
+    if spall:
+        summaries = detector_summaries(spall)
+        on_time = [n for n, s in summaries.items() if all(c.delay == 0 for c in s.cases)]
+        never = {n: sum(c.alarm is None for c in s.cases) for n, s in summaries.items()}
+        often_never = [n for n, k in never.items() if 2 * k >= len(spall)]
+        text = (
+            f"- **Simulated spall, {len(spall)} seeds**: first sustained alarm on the onset day "
+            f"(day 6) for every seed: {_names(on_time)}. No sustained alarm for half the seeds "
+            f"or more: {_names(often_never)}."
+        )
+        if "rms" in summaries:
+            text += (
+                f" `rms` flags {pct(summaries['rms'].faulty_revolutions.rate)} of the spall "
+                "days' revolutions: a spall adds short impacts, little energy."
+            )
+        lines.append(text)
+    lines.extend(_sim_healthy(by_group))
+    return lines
+
+
+def _sim_healthy(by_group: dict[str, list[CaseResult]]) -> list[str]:
+    twins = by_group.get(SIM_TWIN_GROUP, [])
+    if not twins:
+        return []
+    base = detector_summaries(twins)
+    noisy = {n: s.healthy_revolutions.rate or 0.0 for n, s in base.items()}
+    above = [f"`{n}` {rate(r)}" for n, r in noisy.items() if r >= AIM_HEALTHY_RATE]
+    lines = [
+        f"- **Healthy twins** ({len(twins)} seeds, days 2–12): 1 % or more of the revolutions "
+        f"flagged by {', '.join(above) or 'no detector'}. The TSA detectors compute one value "
+        "per 16 revolutions and repeat it, so one unlucky window flags 16 revolutions at once."
+    ]
+    drifting = {g: by_group[g] for g in SIM_DRIFT_GROUPS if g in by_group}
+    if drifting:
+        lines.append(_drift(base, drifting, by_group))
+    return lines
+
+
+def _drift(
+    base: dict[str, DetectorSummary],
+    drifting: dict[str, list[CaseResult]],
+    by_group: dict[str, list[CaseResult]],
+) -> str:
+    """Sustained alarms under the drifts, and the detectors whose flags the drifts change."""
+    drift = {g: detector_summaries(runs) for g, runs in drifting.items()}
+    runs = sum(len(r) for r in drifting.values())
+    alarmed = {
+        n: sum(c.alarm is not None for s in drift.values() for c in s[n].cases) for n in base
+    }
+    raised = [f"`{n}` ({k}/{runs} runs)" for n, k in alarmed.items() if k]
+    changed = []
+    for name in base:
+        if _same_flags(by_group, name):
+            continue
+        moved = " / ".join(rate(drift[g][name].healthy_revolutions.rate) for g in drift)
+        changed.append(f"`{name}` {rate(base[name].healthy_revolutions.rate)} → {moved}")
+    gains = [_gain(g) for g in drift]
+    moving = []
+    for name in base:
+        ratios = [gain_response(by_group[SIM_TWIN_GROUP], drifting[g], name) for g in drift]
+        if any(abs(r - 1.0) >= GAIN_MOVE for r in ratios if np.isfinite(r)):
+            moving.append(f"`{name}` " + " / ".join(signed_pct(r - 1) for r in ratios))
+    return (
+        f"- **±2 % gain drift** ({', '.join(drift)}): sustained alarms from "
+        f"{', '.join(raised) or 'no detector'}. Flags changed by the drift (revolutions "
+        f"flagged, steady twin → drifts): {', '.join(changed) or 'none'}; every other "
+        "detector flags the very same revolutions with and without the drift. What the "
+        "drift does to the scores themselves (median on day 12 against the steady twin's; "
+        f"the gains then differ by {' / '.join(signed_pct(g - 1) for g in gains)}), for "
+        f"those moved by {100 * GAIN_MOVE:g} % or more: {', '.join(moving) or 'none'}; "
+        "these pass the drift on their threshold's margin, not by design."
     )
-    side = "before" if minutes >= 0 else "after"
-    return text + f", {abs(minutes):.0f} min {side} the doubling)"
+
+
+def _gain(group: str) -> float:
+    """The gain of a drifting twin on its last day over the steady twin's."""
+    days = float(SIM_DAYS)
+    return SIM_VARIANTS[group].gain(days) / SIM_VARIANTS[SIM_TWIN_GROUP].gain(days)
+
+
+def _same_flags(by_group: dict[str, list[CaseResult]], name: str) -> bool:
+    """Whether both drifting twins flag exactly the revolutions the steady twin flags."""
+    twins = by_group[SIM_TWIN_GROUP]
+    for group in SIM_DRIFT_GROUPS:
+        for steady, moved in zip(twins, by_group.get(group, []), strict=False):
+            a, b = steady.traces[name].cdd, moved.traces[name].cdd
+            if any(not np.array_equal(x, y) for x, y in zip(a, b, strict=True)):
+                return False
+    return True
 
 
 def _femto(results: Sequence[CaseResult]) -> list[str]:
-    lives = [life_summary(r) for r in results]
     lines = []
-    for life in lives:
-        doubling = "never" if life.rms_doubling is None else life.records[life.rms_doubling]
-        alarms = "; ".join(_when(life, n) for n in DETECTORS if n in life.alarms)
-        lines.append(
-            f"- **FEMTO {life.case}**: RMS doubles at record {doubling}. First sustained "
-            f"alarms: {alarms}."
-        )
-    tracking = [
-        (life.case, *level_tracking(r, "optimal_filter"))
-        for life, r in zip(lives, results, strict=True)
-    ]
-    fits = ", ".join(f"slope {s:.2f}, ρ = {c:.3f} on {name}" for name, s, c in tracking)
-    lines.append(
-        f"- On {'both bearings' if len(lives) > 1 else 'this bearing'} `optimal_filter`'s σ_r² "
-        "is, in effect, the signal's power: across "
-        f"the monitored records its log follows log RMS² ({fits}). Our reading: an AR(2) model "
-        "predicts a broadband bearing signal poorly and about equally badly at every level, so "
-        "the residual stays a near-constant share of the signal and σ_r² rises with any change "
-        "of level, fault or not. Where it alarms before the RMS doubling, it is acting as an "
-        "RMS detector with a tight threshold (S_d is a small multiple of the learning mean), "
-        "not finding a bearing-specific signature."
-    )
-    lines.extend(_quiet_alarms(lives, results))
-    lines.extend(_femto_failures(lives, results))
-    return lines
-
-
-QUIET = 0.9
-"""An alarm at an RMS below this share of the early level is raised on a quieter bearing."""
-
-
-def _quiet_alarms(lives: Sequence[LifeSummary], results: Sequence[CaseResult]) -> list[str]:
-    """Alarms raised while the bearing is *quieter* than during learning: not a growing fault."""
-    lines = []
-    for life, result in zip(lives, results, strict=True):
+    for result in results:
+        life = life_summary(result)
+        doubling = life.rms_doubling
+        names = detector_order(life.alarms)
+        alarms = {n: a for n, a in life.alarms.items() if a is not None}
+        before = [n for n in names if n in alarms and (doubling is None or alarms[n] < doubling)]
+        flooding = [n for n in before if flagged_before_doubling(result, n) >= ALARM_FRACTION]
         early = float(np.median(life.rms[: life.learning_records]))
-        quiet = {
-            name: f"`{name}` (record {life.records[a]}, RMS {life.rms[a] / early:.2f}× early)"
-            for name, a in life.alarms.items()
-            if a is not None and life.rms[a] < QUIET * early
-        }
-        if not quiet:
-            continue
-        verb = "alarms" if len(quiet) == 1 else "alarm"
-        text = (
-            f"- On FEMTO {life.case}, {', '.join(quiet.values())} {verb} while the bearing is "
-            "quieter than during learning: a change from the learning period, not a growing "
-            "fault (a wearing bearing gets louder)."
+        rest = [n for n in before if n not in flooding]
+        quiet = [n for n in rest if life.rms[alarms[n]] < QUIET * early]
+        clean = [n for n in rest if n not in quiet]
+        never = [n for n in names if life.alarms[n] is None]
+        lines.append(
+            f"- **FEMTO {life.case}**: RMS doubles at record "
+            f"{'never' if doubling is None else life.records[doubling]}. Sustained alarm before "
+            f"it, with under half of the life before it flagged, on a louder bearing: "
+            f"{_names(clean)}. Before it but flagging half or more of that life (not "
+            f"distinguishable from flagging everything): {_names(flooding)}. Before it on a "
+            f"bearing quieter than {QUIET:g}× its early level (a change from learning, not a "
+            f"growing fault): {_names(quiet)}. Never: {_names(never)}."
         )
-        if "optimal_filter_relative" in quiet:
-            text += _relative_when_quiet(result, early)
-        lines.append(text)
+        if flooding:
+            lines.append(_learning_period(result))
+    lines.extend(_femto_levels(results))
     return lines
 
 
-def _relative_when_quiet(result: CaseResult, early: float) -> str:
-    """The relative score's flags on quiet against other records before the RMS doubling."""
+def _learning_period(result: CaseResult) -> str:
     records = [i for i in healthy_records(result) if i >= result.learning_records]
-    cdd = result.traces["optimal_filter_relative"].cdd
-    quiet = [cdd[i] for i in records if result.rms[i] < QUIET * early]
-    other = [cdd[i] for i in records if result.rms[i] >= QUIET * early]
-    if not quiet or not other:
-        return ""
-    on_quiet = float(np.mean(np.concatenate(quiet)))
-    on_other = float(np.mean(np.concatenate(other)))
-    if on_quiet <= 2 * on_other:
-        return ""
+    learning = result.rms[: result.learning_records]
+    later = result.rms[records]
     return (
-        f" Before the doubling the relative score flags {_pct(on_quiet)} of the revolutions "
-        f"of records quieter than {QUIET:g}× early and {_pct(on_other)} of the others; our "
-        "reading: a quieter signal leaves a larger share to the broadband floor the AR(2) "
-        "model cannot predict, so σ_r²/σ² rises when the level falls."
+        f"  - Why the early alarms on {result.case.name}: the learning records (the first ~20 "
+        f"min) are not the bearing's steady running: their RMS has median "
+        f"{np.median(learning):.2f} g (range {learning.min():.2f}–{learning.max():.2f} g), the "
+        f"later records before the doubling a median of {np.median(later):.2f} g. A learning "
+        "period that spans the run's operating states (or a re-learn after run-in) is what "
+        "this bearing needs; the evaluation keeps one rule for all cases and does not tune it."
     )
 
 
-def _femto_failures(lives: Sequence[LifeSummary], results: Sequence[CaseResult]) -> list[str]:
-    """A bearing on which the optimal filter flags most of the stretch before RMS doubling: why."""
-    lines = []
-    for life, result in zip(lives, results, strict=True):
-        healthy = [i for i in healthy_records(result) if i >= life.learning_records]
-        flagged = float(
-            np.mean(np.concatenate([result.traces["optimal_filter"].cdd[i] for i in healthy]))
-        )
-        alarm = life.alarms.get("optimal_filter")
-        if alarm is None or flagged < 0.5:
-            continue
-        learning = result.rms[: life.learning_records]
-        later = result.rms[healthy]
-        relative = result.traces["optimal_filter_relative"]
-        ratio = np.median(np.concatenate([relative.scores[i] for i in healthy])) / (
-            relative.threshold
-        )
-        after = (
-            (int(life.records[alarm]) - int(life.records[life.learning_records - 1]))
-            * FEMTO_SECONDS_PER_RECORD
-            / 60.0
-        )
-        lines.append(
-            f"- **The optimal filter fails on FEMTO {life.case}**: it alarms at record "
-            f"{life.records[alarm]}, {after:.0f} min after the learning period, and flags "
-            f"{_pct(flagged)} of the revolutions before the RMS doubling — whatever f_m (see the "
-            "false-alarm tables). The learning records (the first ~20 min) are not the "
-            f"bearing's healthy running: their RMS has median {np.median(learning):.2f} g "
-            f"(range {learning.min():.2f}–{learning.max():.2f} g, with a dip near its end), the "
-            f"later records before the doubling a median of {np.median(later):.2f} g. The "
-            "relative score, blind to the level, alarms as well (its median score before the "
-            f"doubling is {ratio:.1f}× its S_d), so the spectrum changed after the learning "
-            "period, not only the level. A learning period that spans the run's operating "
-            "states (or a re-learn after run-in) is what this bearing needs; the evaluation "
-            "keeps one rule for all cases and does not tune it."
-        )
-    return lines
+def _femto_levels(results: Sequence[CaseResult]) -> list[str]:
+    names = detector_order({n for r in results for n in r.traces})
+    rhos = {n: [level_tracking(r, n)[1] for r in results if n in r.traces] for n in names}
+    level = [n for n, v in rhos.items() if v and all(x >= LEVEL_RHO for x in v)]
+    return [
+        f"- Level detectors on FEMTO (log median score follows log RMS² with ρ ≥ {LEVEL_RHO:g} "
+        f"on every bearing): {_names(level)}. Their alarms are level alarms: before the RMS "
+        "doubling they fire on a tighter level threshold than 2×, not on a bearing-specific "
+        "signature. The TSA detectors average revolutions of different records at unrelated "
+        "phases here (no tacho, 0.1 s snapshots), so FEMTO does not test gear diagnostics."
+    ]
 
 
 def _cwru(results: Sequence[CaseResult]) -> list[str]:
     lines = []
     for result in results:
-        table = flagged_table(result)
-        faults = [i for i, c in enumerate(table.conditions) if c is Condition.FAULTY]
-        normal = [i for i, c in enumerate(table.conditions) if c is Condition.HEALTHY]
-        of = table.fractions["optimal_filter"]
-        rel = table.fractions["optimal_filter_relative"]
-        kurt = table.fractions["kurtosis"]
+        tab = flagged_table(result)
+        faults = [i for i, c in enumerate(tab.conditions) if c is Condition.FAULTY]
+        normal = [i for i, c in enumerate(tab.conditions) if c is Condition.HEALTHY]
+        names = detector_order(tab.fractions)
+        every = [n for n in names if all(tab.fractions[n][i] >= ALARM_FRACTION for i in faults)]
+        few = [n for n in names if sum(tab.fractions[n][i] >= ALARM_FRACTION for i in faults) <= 1]
         loud = result.rms[faults] / result.rms[normal[0]]
-        slope, rho = level_tracking(result, "optimal_filter")
-        hits = [table.rows[i] for i in faults if kurt[i] >= 0.5]
-        misses = [table.rows[i] for i in faults if kurt[i] < 0.5]
-        lowest = min(faults, key=lambda i: of[i])
+        rhos = {n: level_tracking(result, n)[1] for n in every}
+        level = [n for n, rho in rhos.items() if rho >= LEVEL_RHO]
         lines.append(
-            f"- **CWRU**: `optimal_filter` flags {_pct(of[normal[0]])} of the held-out normal "
-            f"half and {_pct(of[lowest])}–{_pct(max(of[i] for i in faults))} of each fault file "
-            f"(lowest: {table.rows[lowest]}). The fault records are also "
-            f"{loud.min():.1f}–{loud.max():.1f}× louder than the normal one, and across the "
-            f"records log σ_r² follows log RMS² (slope {slope:.2f}, ρ = {rho:.2f}): as on "
-            "FEMTO the score is mostly the level, and the normal and fault records were not "
-            "made with the same bearing installed (SOURCE.md), which changes the level too. "
-            f"`optimal_filter_relative` flags at most {_pct(max(rel[i] for i in faults))} of "
-            "any fault file: the faults do not change the share of the signal an AR(2) model "
-            f"cannot predict. `kurtosis` alarms (≥ 50 %) on {', '.join(hits) or 'none'} and "
-            f"not on {', '.join(misses) or 'none'}."
+            f"- **CWRU**: ≥ 50 % of every fault file flagged by {_names(every)}; at most one of "
+            f"the {len(faults)} by {_names(few)}. The fault records are "
+            f"{loud.min():.1f}–{loud.max():.1f}× louder than the normal one, and of those that "
+            f"flag every file, {_names(level)} follow the level across the records "
+            f"(ρ ≥ {LEVEL_RHO:g} of log score on log RMS²); SOURCE.md warns the normal and fault "
+            "records were made with different bearings installed, which changes the level too. "
+            "The TSA detectors keep what is synchronous with the shaft, and bearing defect "
+            "frequencies are not shaft orders: they are not the tool for this data."
         )
     return lines
 
 
 def _spectraquest(results: Sequence[CaseResult]) -> list[str]:
     rows = [s for r in results for s in separability(r)]
-    lines = [f"- **SpectraQuest** ({len(results)} cases, load × channel), as separability:"]
-    for name in DETECTORS:
-        mine = [s for s in rows if s.detector == name]
-        if not mine:
-            continue
-        aucs = np.array([s.auc for s in mine])
-        strong = int(np.count_nonzero((aucs >= 0.9) | (aucs <= 0.1)))
-        higher = int(np.count_nonzero(aucs > 0.5))
-        lines.append(
-            f"  - `{name}`: AUC median {np.median(aucs):.2f} (range {aucs.min():.2f}–"
-            f"{aucs.max():.2f}); strong separation (AUC ≥ 0.9 or ≤ 0.1) in {strong} of "
-            f"{len(mine)} cases; the broken-labelled file scores higher in {higher} of "
-            f"{len(mine)}; at the data-derived f_m it flags "
-            f"{_pct(float(np.mean([s.healthy_flagged for s in mine])))} of healthy held-out "
-            f"and {_pct(float(np.mean([s.faulty_flagged for s in mine])))} of broken-file "
-            "revolutions (mean over cases)."
-        )
-    lines.extend(_directions(rows))
-    lines.append(
-        "  - A threshold flags only upward (score ≥ S_d), so a separation with AUC near 0 "
-        "(the broken-labelled file scoring *lower*) flags nothing. These files cannot say "
-        "which label is right, and the direction changes from sensor to sensor on the same two "
-        "recordings; what they show is which scores tell the two recordings apart."
-    )
-    return lines
-
-
-def _directions(rows: Sequence[Separability]) -> list[str]:
-    """Per channel, the AUC range of each detector that separates strongly somewhere."""
-    lines = []
-    for name in DETECTORS:
-        mine = [s for s in rows if s.detector == name]
-        if not any(s.auc >= 0.9 or s.auc <= 0.1 for s in mine):
-            continue
-        channels = dict.fromkeys(s.case.split(", ")[-1] for s in mine)
-        parts = []
-        for channel in channels:
-            aucs = [s.auc for s in mine if s.case.endswith(f", {channel}")]
-            parts.append(f"{channel} {min(aucs):.2f}–{max(aucs):.2f}")
-        lines.append(f"  - `{name}`, AUC range over the loads per channel: {'; '.join(parts)}.")
-    return lines
-
-
-def _simulated(results: Sequence[CaseResult]) -> list[str]:
-    lines = []
-    for result in results:
-        table = flagged_table(result)
-        alarms = ", ".join(
-            f"`{name}` {'never' if a is None else table.rows[a]}"
-            for name, a in table.alarms.items()
-        )
-        lines.append(f"- **Simulated, {table.case}**: first sustained alarms: {alarms}.")
-    return lines
-
-
-def _worst(rows: Sequence[tuple[str, str, FalseAlarms]]) -> str:
-    rate, stretch, name = max(
-        ((c.per_revolution or 0.0), stretch, name) for stretch, name, c in rows
-    )
-    return "0" if rate == 0 else f"{100 * rate:.2f} % (`{name}`, {stretch})"
+    names = detector_order({s.detector for s in rows})
+    strong = {}
+    for name in names:
+        aucs = np.array([s.auc for s in rows if s.detector == name])
+        strong[name] = (int(np.count_nonzero((aucs <= STRONG) | (aucs >= 1 - STRONG))), aucs)
+    ranked = sorted(names, key=lambda n: -strong[n][0])
+    top = [f"`{n}` {strong[n][0]}/{strong[n][1].size}" for n in ranked[:3] if strong[n][0]]
+    none = [n for n in names if strong[n][0] == 0]
+    one_way = [n for n in names if np.all(strong[n][1] > 0.5) or np.all(strong[n][1] < 0.5)]
+    summaries = detector_summaries(results)
+    flagging = [
+        f"`{n}` {pct(s.faulty_revolutions.rate)}"
+        for n, s in summaries.items()
+        if (s.faulty_revolutions.rate or 0) >= 0.1
+    ]
+    return [
+        f"- **SpectraQuest** ({len(results)} cases, load × channel), as separability: most "
+        f"cases with a strong separation (AUC ≥ {1 - STRONG:g} or ≤ {STRONG:g}): "
+        f"{', '.join(top) or 'none'}; none at all: {_names(none)}. The same direction (the "
+        f"broken-labelled file higher, or lower) in every case: {_names(one_way)}; for the "
+        "others the direction changes with the sensor on the same two recordings. At their "
+        f"own thresholds, 10 % or more of the broken-labelled revolutions are flagged by "
+        f"{', '.join(flagging) or 'no detector'}. A threshold flags only upward, so a "
+        "separation with AUC near 0 flags nothing; and these files cannot say which label is "
+        "right: what they show is which scores tell the two recordings apart.",
+    ]
 
 
 def _false_alarms(evaluation: Evaluation) -> list[str]:
-    every = healthy_stretches(evaluation.results)
-    labelled = [s for s in every if s.parts[0][0].case.records[0].condition is not Condition.LIFE]
+    """How far each ``false_alarm`` detector's healthy rate is from the pfa it was set for."""
+    stretches = [s for s in healthy_stretches(evaluation.results) if labelled(s)]
+    worst: dict[str, tuple[float, Stretch, FalseAlarmRow]] = {}
+    for stretch in stretches:
+        for row in false_alarm_rows(stretch, (), (PFA_SETTINGS[-1],)):
+            observed = row.own.per_revolution or 0.0
+            if row.policy == "false_alarm" and observed > worst.get(row.detector, (-1.0,))[0]:
+                worst[row.detector] = (observed, stretch, row)
     lines = []
-    if labelled:
-        rows = [row for s in labelled for row in false_alarm_rows(s)]
-        parts = []
-        for fm in FM_SETTINGS:
-            worst = _worst([(r.stretch, r.detector, r.counts[fm]) for r in rows])
-            parts.append(f"{'data-derived' if fm is None else f'f_m {fm:g}'}: {worst}")
+    for name, (observed, stretch, row) in worst.items():
+        pfa = row.setting[0]
+        hit = sum(any(r.traces[name].cdd[i].sum() for i in idx) for r, idx in stretch.parts)
+        windows = [int(np.isfinite(r.traces[name].learning_scores).sum()) for r, _ in stretch.parts]
+        stricter = row.by_pfa[PFA_SETTINGS[-1]].per_revolution
         lines.append(
-            "- **False alarms** on the labelled-healthy stretches: the highest per-revolution "
-            "rate of any detector is " + "; ".join(parts) + "."
-        )
-    life = [s for s in every if s not in labelled]
-    if life:
-        rows = [r for s in life for r in false_alarm_rows(s) if r.detector == "optimal_filter"]
-        text = ", ".join(
-            f"{r.stretch.removeprefix('FEMTO ').split(',')[0]} "
-            f"{_rate(r.counts[None])} → {_rate(r.counts[FM_SETTINGS[-1]])}"
-            for r in rows
-        )
-        lines.append(
-            "- On the FEMTO stretches before the RMS doubling, `optimal_filter` flags per "
-            f"revolution, at the data-derived f_m → at f_m = {FM_SETTINGS[-1]:g}: {text}. A "
-            "larger f_m barely helps: the flags come from the level change, not from the "
-            "threshold's margin."
+            f"- **`{name}`'s designed false-alarm rate**: its `false_alarm` threshold is set for "
+            f"pfa = {pfa:g} per revolution; the highest rate it reaches on a labelled-healthy "
+            f"stretch is {rate(observed)} ({stretch.name}: flags in {hit} of its "
+            f"{stretch.cases} cases), {observed / pfa:.0f}× the design, and refitted at pfa = "
+            f"{PFA_SETTINGS[-1]:g} still {rate(stricter)}. The flagged windows lie far beyond "
+            f"the fitted tail, not just above it. Our reading: {_span(windows)} "
+            "learning scores from one day, overlapping (the TSA slides over them), are too few "
+            "to know the tail of the healthy scores; learning longer is the remedy the "
+            "policy's own docstring gives."
         )
     return lines
 
 
-def _rate(counts: FalseAlarms) -> str:
-    rate = counts.per_revolution
-    return "—" if rate is None else _pct(rate)
+MESH_INDICATORS = frozenset({"energy_ratio", "sideband_level", "fm0"})
+"""Fused indicators defined only about a mesh: present when a tooth count was given or found."""
+
+_TITLES = {
+    "simulated": "the simulated runs",
+    "femto": "FEMTO",
+    "cwru": "CWRU",
+    "spectraquest": "SpectraQuest",
+}
+
+
+def _fused(evaluation: Evaluation) -> list[str]:
+    """Per fusing detector, the cases of each data set where it fused the mesh indicators."""
+    seen: dict[str, set[frozenset[str]]] = {}
+    for cases in evaluation.results.values():
+        for result in cases:
+            for name, trace in result.traces.items():
+                seen.setdefault(name, set()).add(frozenset(trace.extras))
+    # a detector fusing mesh indicators somewhere, or fusing different sets in different cases
+    names = detector_order(
+        n for n, sets in seen.items() if len(sets) > 1 or any(MESH_INDICATORS & e for e in sets)
+    )
+    lines = []
+    for name in names:
+        parts = []
+        for key, cases in evaluation.results.items():
+            mine = [r.traces[name].extras for r in cases if name in r.traces]
+            with_mesh = sum(bool(MESH_INDICATORS & set(e)) for e in mine)
+            parts.append(f"{_TITLES.get(key, key)} {with_mesh}/{len(mine)}")
+        lines.append(f"`{name}` {', '.join(parts)}")
+    if not lines:
+        return []
+    return [
+        "- **Which indicators were fused** (cases where the mesh indicators, which need a "
+        f"tooth count given or found, were in the set): {'; '.join(lines)}."
+    ]
 
 
 def observations(evaluation: Evaluation) -> list[str]:
-    """Findings for the data sets that ran, as markdown bullets."""
-    lines: list[str] = []
+    """Findings for the data sets that ran, as markdown bullets (and one table)."""
+    lines: list[str] = [*_aims(evaluation)]
     sections = {
+        "simulated": _simulated,
         "femto": _femto,
         "cwru": _cwru,
         "spectraquest": _spectraquest,
-        "simulated": _simulated,
     }
     for key, finder in sections.items():
         if key in evaluation.results:
             lines.extend(finder(evaluation.results[key]))
+    lines.extend(_fused(evaluation))
     lines.extend(_false_alarms(evaluation))
+    lines.extend(_wins_table(evaluation))
     return lines

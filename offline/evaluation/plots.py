@@ -1,5 +1,10 @@
 """The report's figures, drawn from the summaries (so a figure and its table agree).
 
+With some eighteen detectors, per-detector panels or bars would be unreadable;
+most figures are therefore maps: one row per detector, one column per record
+(or day, or case), the colour the flagged fraction (or the AUC), so a reader
+sees at a glance which detectors light up where.
+
 matplotlib is an optional extra (``pip install 'gearwatch[plot]'``); it is
 imported when a figure is drawn, and `PlotUnavailableError` says what to
 install when it is missing.
@@ -7,14 +12,16 @@ install when it is missing.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
-from gearwatch.offline.evaluation.datasets import DETECTORS
-from gearwatch.offline.evaluation.scoring import ALARM_FRACTION, RMS_FACTOR
+from gearwatch.offline.evaluation.metrics import DetectorSummary, detector_order
+from gearwatch.offline.evaluation.runner import CaseResult
+from gearwatch.offline.evaluation.scoring import RMS_FACTOR
 from gearwatch.offline.evaluation.summaries import (
     FM_CURVE,
     FlaggedTable,
@@ -29,13 +36,12 @@ __all__ = [
     "PlotUnavailableError",
     "plot_days",
     "plot_false_alarm_curves",
-    "plot_flagged_bars",
+    "plot_flag_map",
     "plot_life",
+    "plot_seed_alarms",
     "plot_separability",
     "pyplot",
 ]
-
-_COLOURS = dict(zip(DETECTORS, ("C0", "C1", "C2", "C3"), strict=True))
 
 
 def pyplot() -> Any:
@@ -58,47 +64,57 @@ def _save(fig: Any, path: Path) -> None:
     pyplot().close(fig)
 
 
-def plot_life(life: LifeSummary, path: Path) -> None:
-    """A run to failure: RMS on top, each detector's flagged fraction per record below."""
+def _matrix(fractions: Mapping[str, NDArray[np.float64]]) -> tuple[list[str], NDArray[np.float64]]:
+    names = detector_order(fractions)
+    return names, np.array([fractions[n] for n in names], dtype=np.float64)
+
+
+def _map(ax: Any, values: NDArray[np.float64], names: Sequence[str], x: Any = None) -> Any:
+    """Flagged fractions as a map, grey where undefined (learning), rows labelled."""
     plt = pyplot()
-    x = np.array([int(r) for r in life.records])
-    detectors = list(life.fractions)
-    fig, axes = plt.subplots(
-        1 + len(detectors), 1, figsize=(11, 2.0 + 1.6 * len(detectors)), sharex=True
+    cmap = plt.get_cmap("viridis").with_extremes(bad="0.85")
+    masked = np.ma.masked_invalid(values)
+    if x is None:
+        image = ax.imshow(masked, aspect="auto", cmap=cmap, vmin=0, vmax=1, interpolation="none")
+    else:
+        edges = np.concatenate([[x[0] - 0.5], (x[1:] + x[:-1]) / 2, [x[-1] + 0.5]])
+        rows = np.arange(len(names) + 1) - 0.5
+        image = ax.pcolormesh(edges, rows, masked, cmap=cmap, vmin=0, vmax=1)
+        ax.set_ylim(len(names) - 0.5, -0.5)
+    ax.set_yticks(range(len(names)), names, fontsize="small")
+    return image
+
+
+def plot_life(life: LifeSummary, path: Path) -> None:
+    """A run to failure: RMS on top, below each detector's flagged fraction per record as a map."""
+    plt = pyplot()
+    x = np.array([int(r) for r in life.records], dtype=np.float64)
+    names, values = _matrix(life.fractions)
+    fig, (top, ax) = plt.subplots(
+        2, 1, figsize=(11, 2.4 + 0.3 * len(names)), sharex=True, height_ratios=(1, 2.2)
     )
-    top = axes[0]
     early = float(np.median(life.rms[: life.learning_records]))
     top.semilogy(x, life.rms, "k.", ms=2, label="RMS of the record")
     top.axhline(RMS_FACTOR * early, color="0.4", ls="--", lw=0.8, label="2 × early level")
     top.set_ylabel("RMS (g)")
     _plain_log_ticks(top)
-    if life.rms_doubling is not None:
-        _mark(axes, x[life.rms_doubling], "k", "RMS doubles")
-    for ax, name in zip(axes[1:], detectors, strict=True):
-        fractions = life.fractions[name]
-        ax.fill_between(x, 0, np.nan_to_num(fractions), step="mid", color=_COLOURS.get(name, "C4"))
-        ax.axhline(ALARM_FRACTION, color="0.5", lw=0.6)
-        ax.set_ylim(0, 1.05)
-        ax.set_ylabel("flagged", fontsize="small")
-        ax.set_title(name, fontsize="small", loc="left")
+    top.legend(loc="upper left", fontsize="small")
+    image = _map(ax, values, names, x)
+    for row, name in enumerate(names):
         alarm = life.alarms[name]
         if alarm is not None:
-            ax.axvline(x[alarm], color="r", lw=1.2)
-            ax.annotate(
-                f"first sustained alarm: {x[alarm]}",
-                (x[alarm], 0.9),
-                xytext=(4, 0),
-                textcoords="offset points",
-                color="r",
-                fontsize="small",
-            )
-    learned = x[life.learning_records - 1]
-    for ax in axes:
-        ax.axvspan(x[0], learned, color="0.88", zorder=0)
-    top.legend(loc="upper left", fontsize="small")
-    axes[-1].set_xlabel("original record number (10 s apart; grey: learning)")
+            ax.plot([x[alarm]], [row], marker="|", color="r", ms=9, mew=2)
+    if life.rms_doubling is not None:
+        for axis in (top, ax):
+            axis.axvline(x[life.rms_doubling], color="k", lw=0.8, ls=":")
+    fig.colorbar(image, ax=[top, ax], label="flagged fraction", pad=0.01, fraction=0.03)
+    ax.set_xlabel(
+        "original record number (10 s apart; grey: learning; red: first sustained alarm; "
+        "dotted: RMS doubles)"
+    )
     fig.suptitle(f"FEMTO {life.case}: flagged fraction per record over the whole life")
-    _save(fig, path)
+    fig.savefig(path, dpi=100, bbox_inches="tight")  # tight_layout cannot place a shared colorbar
+    plt.close(fig)
 
 
 def _plain_log_ticks(ax: Any) -> None:
@@ -110,89 +126,131 @@ def _plain_log_ticks(ax: Any) -> None:
     ax.yaxis.set_minor_formatter(NullFormatter())
 
 
-def _mark(axes: Sequence[Any], x: float, colour: str, label: str) -> None:
-    for ax in axes:
-        ax.axvline(x, color=colour, lw=0.8, ls=":")
-    axes[0].annotate(label, (x, 0.02), xycoords=("data", "axes fraction"), fontsize="small")
-
-
-def plot_flagged_bars(table: FlaggedTable, path: Path, *, title: str) -> None:
-    """Grouped bars: flagged fraction of each record (rows) for each detector."""
+def plot_flag_map(table: FlaggedTable, path: Path, *, title: str) -> None:
+    """Flagged fraction of each record (columns) for each detector (rows), values written in."""
     plt = pyplot()
-    detectors = list(table.fractions)
-    fig, ax = plt.subplots(figsize=(10, 3.6))
-    width = 0.8 / len(detectors)
-    x = np.arange(len(table.rows))
-    for k, name in enumerate(detectors):
-        values = np.nan_to_num(table.fractions[name])
-        ax.bar(x + k * width, values, width, label=name, color=_COLOURS.get(name, "C4"))
-    ax.set_xticks(x + 0.4 - width / 2, table.rows, fontsize="small")
-    ax.set_ylim(0, 1.25)
-    ax.set_yticks(np.linspace(0, 1, 6))
-    ax.set_ylabel("flagged fraction")
-    ax.legend(fontsize="small", ncol=len(detectors), loc="upper center")
+    names, values = _matrix(table.fractions)
+    fig, ax = plt.subplots(figsize=(1.2 * len(table.rows) + 3, 0.32 * len(names) + 1.4))
+    image = _map(ax, values, names)
+    for (row, col), value in np.ndenumerate(values):
+        if np.isfinite(value):
+            colour = "k" if value > 0.6 else "w"
+            ax.text(
+                col, row, f"{100 * value:.0f}", ha="center", va="center", fontsize=7, color=colour
+            )
+    ax.set_xticks(range(len(table.rows)), table.rows, fontsize="small")
+    fig.colorbar(image, ax=ax, label="flagged fraction", pad=0.01)
     ax.set_title(title)
     _save(fig, path)
 
 
 def plot_days(tables: Sequence[FlaggedTable], path: Path) -> None:
-    """Per-day flagged fraction of each detector, one panel per run."""
+    """Per-day flagged fraction of each detector, one map per run."""
     plt = pyplot()
-    fig, axes = plt.subplots(1, len(tables), figsize=(5.5 * len(tables), 3.4), sharey=True)
-    for ax, table in zip(np.atleast_1d(axes), tables, strict=True):
-        days = np.arange(1, len(table.rows) + 1)
-        for name, fractions in table.fractions.items():
-            ax.plot(days, fractions, "o-", ms=3, label=name, color=_COLOURS.get(name, "C4"))
-        ax.axhline(ALARM_FRACTION, color="0.5", lw=0.6)
-        ax.axvspan(0.5, 1.5, color="0.88", zorder=0)
-        ax.set_xticks(days)
+    height = 0.3 * max(len(t.fractions) for t in tables) + 1.6
+    fig, axes = plt.subplots(1, len(tables), figsize=(5.8 * len(tables) + 1, height))
+    image = None
+    for k, (ax, table) in enumerate(zip(np.atleast_1d(axes), tables, strict=True)):
+        names, values = _matrix(table.fractions)
+        image = _map(ax, values, names)
+        if k:
+            ax.set_yticklabels([])
+        days = [label.removeprefix("day ").lstrip("0") for label in table.rows]
+        ax.set_xticks(range(len(days)), days, fontsize="small")
         ax.set_xlabel("day (grey: learning)")
-        ax.set_title(table.case)
-        ax.set_ylim(-0.03, 1.05)
-    np.atleast_1d(axes)[0].set_ylabel("flagged fraction")
-    np.atleast_1d(axes)[0].legend(fontsize="small")
+        ax.set_title(table.case, fontsize="medium")
+    if image is not None:
+        fig.colorbar(image, ax=list(np.atleast_1d(axes)), label="flagged fraction", pad=0.01)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+
+
+def plot_seed_alarms(
+    summaries: Mapping[str, DetectorSummary], runs: Sequence[CaseResult], path: Path
+) -> None:
+    """First sustained alarm day of every seed, one row per detector (right: never)."""
+    plt = pyplot()
+    names = detector_order(summaries)
+    days = len(runs[0].case.records)
+    never = days + 1.5
+    fig, ax = plt.subplots(figsize=(8, 0.3 * len(names) + 1.4))
+    rng = np.random.default_rng(0)  # jitter only, so equal days stay visible
+    for row, name in enumerate(names):
+        found = []
+        for outcome in summaries[name].cases:
+            found.append(never if outcome.alarm is None else outcome.alarm + 1.0)
+        jitter = rng.uniform(-0.25, 0.25, len(found))
+        ax.plot(np.array(found), row + jitter, "o", ms=3.5, color="C0", alpha=0.7)
+    onset = next(c.reference for c in summaries[names[0]].cases if c.reference is not None)
+    ax.axvline(onset + 1, color="r", lw=0.8, ls=":")
+    ax.set_yticks(range(len(names)), names, fontsize="small")
+    ax.set_ylim(len(names) - 0.5, -0.5)
+    ax.set_xticks([*range(2, days + 1), never], [*map(str, range(2, days + 1)), "never"])
+    ax.set_xlabel("first sustained alarm, day (dotted: spall onset); one dot per seed")
     _save(fig, path)
 
 
+def _max_mean(stretches: Sequence[Stretch], name: str) -> bool:
+    """Whether ``name`` runs under the paper's max · f_m wherever it runs (it then has an f_m)."""
+    traces = [r.traces[name] for s in stretches for r, _ in s.parts if name in r.traces]
+    return all(t.policy_name == "max_mean" for t in traces)
+
+
 def plot_separability(rows: Sequence[Separability], path: Path) -> None:
-    """AUC (broken above healthy) per load, one panel per channel."""
+    """AUC of each detector (rows) on each case (columns), 0.5 white, 0 and 1 saturated."""
     plt = pyplot()
-    channels = list(dict.fromkeys(r.case.split(", ")[1] for r in rows))
-    fig, axes = plt.subplots(1, len(channels), figsize=(3.2 * len(channels) + 1, 3.2), sharey=True)
-    for ax, channel in zip(np.atleast_1d(axes), channels, strict=True):
-        mine = [r for r in rows if r.case.endswith(f", {channel}")]
-        for name in dict.fromkeys(r.detector for r in mine):
-            points = [(int(r.case.split()[1]), r.auc) for r in mine if r.detector == name]
-            loads, values = zip(*points, strict=True)
-            ax.plot(loads, values, "o-", ms=3, label=name, color=_COLOURS.get(name, "C4"))
-        ax.axhline(0.5, color="0.5", lw=0.6)
-        ax.set_ylim(-0.02, 1.02)
-        ax.set_xlabel("load (%)")
-        ax.set_title(channel)
-    np.atleast_1d(axes)[0].set_ylabel("AUC, P(broken > healthy)")
-    np.atleast_1d(axes)[-1].legend(fontsize="x-small")
+    cases = list(dict.fromkeys(r.case for r in rows))
+    names = detector_order(r.detector for r in rows)
+    values = np.full((len(names), len(cases)), np.nan)
+    for r in rows:
+        values[names.index(r.detector), cases.index(r.case)] = r.auc
+    fig, ax = plt.subplots(figsize=(0.5 * len(cases) + 4, 0.3 * len(names) + 2))
+    cmap = plt.get_cmap("RdBu_r").with_extremes(bad="0.85")
+    image = ax.imshow(np.ma.masked_invalid(values), aspect="auto", cmap=cmap, vmin=0, vmax=1)
+    labels = [c.replace("load ", "").replace(" %, ", "\n") for c in cases]
+    ax.set_xticks(range(len(cases)), labels, fontsize="x-small")
+    ax.set_yticks(range(len(names)), names, fontsize="small")
+    ax.set_xlabel("load (%) and channel (grey: not run)")
+    fig.colorbar(image, ax=ax, label="AUC, P(broken > healthy)", pad=0.01)
     _save(fig, path)
 
 
 def plot_false_alarm_curves(stretches: Sequence[Stretch], path: Path) -> None:
-    """Per-revolution false-alarm rate against f_m, one panel per detector, a line per stretch."""
+    """False alarms per revolution against f_m: a panel per max_mean detector, a line a stretch."""
     plt = pyplot()
-    detectors = [d for d in DETECTORS if any(d in s.detectors() for s in stretches)]
+    names = [
+        n
+        for n in detector_order({d for s in stretches for d in s.detectors()})
+        if _max_mean(stretches, n)
+    ]
+    columns = 5
+    rows = -(-len(names) // columns)
     fig, axes = plt.subplots(
-        1, len(detectors), figsize=(3.6 * len(detectors) + 1, 4.4), sharey=True
+        rows, columns, figsize=(3.2 * columns, 2.6 * rows + 1), sharey=True, squeeze=False
     )
     lines: dict[str, Any] = {}
-    for ax, name in zip(np.atleast_1d(axes), detectors, strict=True):
+    for ax, name in zip(axes.flat, names, strict=False):
         for k, stretch in enumerate(stretches):
             if name in stretch.detectors():
                 rates = 100.0 * false_alarm_curve(stretch, name)
-                (lines[stretch.name],) = ax.plot(FM_CURVE, rates, lw=1.2, color=f"C{k}")
+                label = f"S{k + 1}: {stretch.name}"
+                (lines[label],) = ax.plot(FM_CURVE, rates, lw=1.1, color=f"C{k % 10}")
         ax.axvline(1.21, color="0.4", ls=":", lw=0.8)
         ax.set_yscale("symlog", linthresh=0.1)
+        ax.set_title(name, fontsize="medium")
+    spare = list(axes.flat[len(names) :])
+    for ax in spare:
+        ax.set_axis_off()
+    for ax in axes[:, 0]:
+        ax.set_ylabel("false alarms / rev (%)")
+    for ax in axes.flat[: len(names)][-columns:]:
         ax.set_xlabel("f_m (dotted: the paper's 1.21)")
-        ax.set_title(name)
-    np.atleast_1d(axes)[0].set_ylabel("false alarms per revolution (%)")
-    fig.legend(list(lines.values()), list(lines), loc="lower center", ncol=3, fontsize="small")
-    fig.tight_layout(rect=(0, 0.14, 1, 1))
+    handles, labels = list(lines.values()), list(lines)
+    if spare:
+        spare[0].legend(handles, labels, loc="center left", fontsize="small", frameon=False)
+        _save(fig, path)
+        return
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize="small")
+    fig.tight_layout(rect=(0, 0.04 + 0.03 * (len(lines) + 1) / 2, 1, 1))
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -6,9 +6,10 @@ SpectraQuest files each have their own period, the CWRU files each their own
 whole case is then replayed in one pass: the same code path as ``gearwatch
 replay``, one pipeline for the whole life, learning on its first revolutions.
 
-What is kept per detector is a `Trace`: the learning scores (from which any
-other f_m gives its own S_d exactly, since no score depends on f_m) and, per
-record, the monitored scores and decisions.
+What is kept per detector is a `Trace`: the threshold policy it ran under,
+the learning scores (from which the same policy at another setting, another
+f_m or another pfa, gives its own S_d exactly, since no score depends on
+it) and, per record, the monitored scores and decisions.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,14 +27,18 @@ from gearwatch.agent.framing import Framing, frame_recording
 from gearwatch.agent.recordings import load_recording
 from gearwatch.offline.evaluation.datasets import Case, Record
 from gearwatch.offline.replay import ReplayRow, ReplaySummary, replay
+from gearwatch.plugins.base import apply_threshold_config
 from gearwatch.plugins.detector import Phase
-from gearwatch.server.pipeline_config import PipelineConfig
+from gearwatch.server.pipeline_config import DetectorSpec, PipelineConfig
 from gearwatch.server.plugin_host import PluginHost
 
-__all__ = ["CaseResult", "Progress", "Trace", "run_case"]
+__all__ = ["MAX_MEAN", "CaseResult", "Progress", "Trace", "policies", "run_case"]
 
 Progress = Callable[[str], None]
 """Receives one line of progress text."""
+
+MAX_MEAN: Mapping[str, Any] = {"policy": "max_mean", "fm": None}
+"""The paper's rule with the data-derived f_m: every detector's default but ``gear_health``'s."""
 
 
 @dataclass(frozen=True)
@@ -45,10 +51,21 @@ class Trace:
 
     detector: str
     learning_scores: NDArray[np.float64]
+    """The scores the threshold policy was fitted on (NaN for pending revolutions)."""
     threshold: float
-    """S_d with the data-derived f_m, as the detector set it."""
+    """S_d as the detector set it under its own policy."""
     scores: tuple[NDArray[np.float64], ...]
     cdd: tuple[NDArray[np.int8], ...]
+    policy: Mapping[str, Any] = field(default_factory=lambda: dict(MAX_MEAN))
+    """The threshold policy's configuration, ``{"policy": name, ...}``."""
+    extras: tuple[str, ...] = ()
+    """Names of the extras its monitored revolutions carried (``gear_health``: the
+    indicators it fused, which with ``teeth: auto`` says whether it found a mesh)."""
+
+    @property
+    def policy_name(self) -> str:
+        """``max_mean`` (the paper's max · f_m), ``false_alarm``, or another policy's name."""
+        return str(self.policy.get("policy", "own"))
 
 
 @dataclass(frozen=True)
@@ -104,6 +121,21 @@ def _samples_per_rev(records: tuple[Record, ...]) -> int:
     return sizes.pop()
 
 
+def policies(detectors: tuple[DetectorSpec, ...], host: PluginHost) -> dict[str, dict[str, Any]]:
+    """Each detector's threshold policy, read from a fresh instance built as the pipeline builds it.
+
+    A detector not built on `~gearwatch.plugins.ThresholdedDetector` reports
+    no policy: it decides by its own rule, ``{"policy": "own"}``.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for spec in detectors:
+        detector = host.create(spec.plugin, spec.params)
+        apply_threshold_config(detector, spec.threshold)
+        config = detector.params().get("threshold")
+        out[spec.name] = dict(config) if isinstance(config, Mapping) else {"policy": "own"}
+    return out
+
+
 class _Collector:
     """Sorts replay rows into per-detector, per-record arrays."""
 
@@ -114,6 +146,7 @@ class _Collector:
             n: [[] for _ in range(records)] for n in names
         }
         self._cdd: dict[str, list[list[int]]] = {n: [[] for _ in range(records)] for n in names}
+        self._extras: dict[str, dict[str, None]] = {n: {} for n in names}
         self.learning_records = 0
 
     def add(self, row: ReplayRow, record: int) -> None:
@@ -124,8 +157,10 @@ class _Collector:
             return
         self._scores[row.detector][record].append(row.score)
         self._cdd[row.detector][record].append(row.cdd)
+        if row.extras:
+            self._extras[row.detector].update(dict.fromkeys(row.extras))
 
-    def traces(self) -> dict[str, Trace]:
+    def traces(self, policy: Mapping[str, Mapping[str, Any]]) -> dict[str, Trace]:
         return {
             name: Trace(
                 detector=name,
@@ -133,6 +168,8 @@ class _Collector:
                 threshold=self._threshold[name],
                 scores=tuple(np.array(s, dtype=np.float64) for s in self._scores[name]),
                 cdd=tuple(np.array(c, dtype=np.int8) for c in self._cdd[name]),
+                policy=policy[name],
+                extras=tuple(self._extras[name]),
             )
             for name in self._learning
         }
@@ -188,7 +225,7 @@ def run_case(
         rms=prepared.rms,
         revolutions=prepared.revolutions,
         learning_records=collector.learning_records,
-        traces=collector.traces(),
+        traces=collector.traces(policies(case.detectors, host)),
         seconds=time.perf_counter() - start,
         errors=dict(summary.detector_errors),
     )

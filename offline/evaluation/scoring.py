@@ -33,10 +33,19 @@ False-alarm rate on a healthy stretch
     flagged revolutions in a day (50 × the per-revolution rate) and the
     number of days that would alarm (≥ 50 % of the day flagged).
 
-Changing f_m
+Changing f_m (or pfa)
     No score depends on f_m: it only scales S_d = max · f_m. The decisions at
     another f_m are therefore recomputed exactly from the learning scores
-    with the detectors' own rule (`~gearwatch.plugins.threshold.MaxMeanThreshold`).
+    with the detectors' own rule (`~gearwatch.plugins.threshold.MaxMeanPolicy`).
+    Only for detectors under that policy: a detector under the ``false_alarm``
+    policy (``gear_health`` by default) has no f_m to change; its decisions at
+    another pfa are recomputed the same way, with its own policy refitted on
+    the same learning scores.
+
+Per revolution and per record
+    A rate per revolution counts revolutions; a rate per record counts
+    records, a record counting as flagged when its flagged fraction is at
+    least 0.5 (the level of a sustained alarm's records).
 """
 
 from __future__ import annotations
@@ -48,7 +57,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gearwatch.offline.evaluation.runner import Trace
-from gearwatch.plugins.threshold import MaxMeanThreshold
+from gearwatch.plugins.threshold import MaxMeanPolicy, Threshold, policy_from_config
 
 __all__ = [
     "ALARM_FRACTION",
@@ -58,10 +67,13 @@ __all__ = [
     "FalseAlarms",
     "auc",
     "decisions",
+    "decisions_at_pfa",
     "derived_fm",
     "false_alarms",
     "first_sustained_alarm",
     "flagged_fractions",
+    "record_flagged",
+    "refit",
     "rms_doubling",
 ]
 
@@ -148,15 +160,81 @@ def rms_doubling(
     return int(later[0]) + learning_records if later.size else None
 
 
-def decisions(trace: Trace, fm: float | None) -> tuple[NDArray[np.int8], ...]:
-    """C_dd of each record's monitored revolutions with S_d = max · ``fm`` (None: max/mean)."""
-    threshold = MaxMeanThreshold(fm).fit(trace.learning_scores)
-    return tuple(threshold.decide(scores) for scores in trace.scores)
+def refit(trace: Trace, **changes: object) -> Threshold:
+    """The trace's own threshold policy with ``changes`` applied, fitted on its learning scores.
+
+    Exact: the policy sees the very scores the detector gave it, so with no
+    change this is the detector's own S_d.
+    """
+    return policy_from_config({**trace.policy, **changes}).fit(trace.learning_scores)
+
+
+def decisions(
+    trace: Trace, fm: float | None, records: Sequence[int] | None = None
+) -> tuple[NDArray[np.int8], ...]:
+    """C_dd of each record's monitored revolutions with S_d = max · ``fm`` (None: max/mean).
+
+    ``fm=None`` gives the detector's own decisions, under whatever policy it
+    ran (for max_mean, the data-derived f_m); for a detector under another
+    policy it is the only value allowed (there is no f_m to change).
+    ``records`` picks the records (default all), in the order given.
+
+    Raises
+    ------
+    ValueError
+        If ``fm`` is given for a detector whose S_d is not max · f_m.
+    """
+    chosen = range(len(trace.scores)) if records is None else records
+    if fm is None:  # the detector's own (a test holds them equal to a refit)
+        return tuple(trace.cdd[i] for i in chosen)
+    if trace.policy_name != "max_mean":
+        raise ValueError(
+            f"{trace.detector}: its threshold policy is {trace.policy_name!r}, not max · f_m; "
+            "there is no f_m to change"
+        )
+    threshold = MaxMeanPolicy(fm).fit(trace.learning_scores)
+    return tuple(threshold.decide(trace.scores[i]) for i in chosen)
+
+
+def decisions_at_pfa(
+    trace: Trace, pfa: float, records: Sequence[int] | None = None
+) -> tuple[NDArray[np.int8], ...]:
+    """C_dd of each record (or of ``records``) with the ``false_alarm`` policy refitted at ``pfa``.
+
+    Raises
+    ------
+    ValueError
+        If the detector does not run under the ``false_alarm`` policy.
+    """
+    if trace.policy_name != "false_alarm":
+        raise ValueError(f"{trace.detector}: policy {trace.policy_name!r} has no pfa")
+    threshold = refit(trace, pfa=pfa)
+    chosen = range(len(trace.scores)) if records is None else records
+    return tuple(threshold.decide(trace.scores[i]) for i in chosen)
 
 
 def derived_fm(trace: Trace) -> float:
-    """The data-derived f_m (max/mean of the learning scores) of a detector."""
-    return MaxMeanThreshold().fit(trace.learning_scores).fm_
+    """The data-derived f_m (max/mean of the learning scores) of a max_mean detector."""
+    if trace.policy_name != "max_mean":
+        raise ValueError(f"{trace.detector}: policy {trace.policy_name!r} has no f_m")
+    return MaxMeanPolicy().fit(trace.learning_scores).fm_
+
+
+def record_flagged(
+    fractions: NDArray[np.float64], *, level: float = ALARM_FRACTION
+) -> NDArray[np.float64]:
+    """Per record: 1 where its flagged fraction reaches ``level``, 0 below, NaN if undefined.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> record_flagged(np.array([0.2, 0.5, np.nan])).tolist()
+    [0.0, 1.0, nan]
+    """
+    with np.errstate(invalid="ignore"):
+        hit = (fractions >= level).astype(np.float64)
+    flagged: NDArray[np.float64] = np.where(np.isfinite(fractions), hit, np.nan)
+    return flagged
 
 
 @dataclass(frozen=True)

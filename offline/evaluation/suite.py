@@ -1,9 +1,9 @@
 """Build the selected data sets, run every case, and gather the results for the report.
 
-The full suite runs in well under a minute on two cores, so the cases run one
-after another; ``quick`` keeps one slice of each real data set (for a smoke
-run), the simulated bench whole (it takes a second and carries the asserted
-outcomes).
+The full suite (eighteen detectors, 63 cases with the simulated seed sweep)
+replays in about a minute on two idle cores, so the cases run one after
+another, each reporting its progress; ``quick`` keeps one slice of each real
+data set and two of the ten simulated seeds (for a smoke run).
 """
 
 from __future__ import annotations
@@ -25,9 +25,11 @@ QUICK_SLICES = {
     "femto": "Bearing2_1 only",
     "cwru": "normal, IR007, B007, OR007@6",
     "spectraquest": "loads 0 and 80 %, channel a1",
-    "simulated": "whole",
+    "simulated": "seeds 0 and 1 of the ten",
 }
 """What ``quick`` keeps of each data set."""
+QUICK_SEEDS = (0, 1)
+"""The simulated seeds of a quick run."""
 
 
 @dataclass(frozen=True)
@@ -60,7 +62,9 @@ def build(key: str, root: Path, workdir: Path, *, quick: bool) -> DataSet:
             if quick
             else datasets.spectraquest(root)
         ),
-        "simulated": lambda: datasets.simulated(workdir / "simulated"),
+        "simulated": lambda: datasets.simulated(
+            workdir / "simulated", seeds=QUICK_SEEDS if quick else datasets.SIM_SEEDS
+        ),
     }
     if key not in builders:
         raise ValueError(f"unknown data set {key!r}; expected one of {', '.join(builders)}")
@@ -98,6 +102,12 @@ def run_evaluation(
     with tempfile.TemporaryDirectory(prefix="gearwatch-evaluate-") as tmp:
         work = Path(tmp)
         for key in keys:
+            if progress:
+                progress(
+                    f"{key}: reading the data set"
+                    if key != "simulated"
+                    else f"{key}: writing the simulated runs"
+                )
             try:
                 data = build(key, root, work, quick=quick)
             except DataMissingError as exc:

@@ -2,25 +2,28 @@
 
 One function per kind of table: a run to failure (FEMTO), a flagged-fraction
 table per record (CWRU, the simulated bench), two-class separability
-(SpectraQuest), and the false alarms of every healthy stretch under each f_m.
-The report and the plots only format what these return, so a figure and the
-table beside it can never disagree.
+(SpectraQuest), and the false alarms of every healthy stretch at each
+detector's own threshold and, for the detectors under the paper's max · f_m,
+at other f_m (under ``false_alarm``, at other pfa). The report and the plots
+only format what these return, so a figure and the table beside it can never
+disagree. The per-detector rates over whole data sets are in `metrics`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from gearwatch.offline.evaluation.datasets import Condition
-from gearwatch.offline.evaluation.runner import CaseResult
+from gearwatch.offline.evaluation.runner import CaseResult, Trace
 from gearwatch.offline.evaluation.scoring import (
     FalseAlarms,
     auc,
     decisions,
+    decisions_at_pfa,
     derived_fm,
     false_alarms,
     first_sustained_alarm,
@@ -31,6 +34,7 @@ from gearwatch.offline.evaluation.scoring import (
 __all__ = [
     "FM_CURVE",
     "FM_SETTINGS",
+    "PFA_SETTINGS",
     "FalseAlarmRow",
     "FlaggedTable",
     "LifeSummary",
@@ -38,17 +42,25 @@ __all__ = [
     "Stretch",
     "false_alarm_curve",
     "false_alarm_rows",
+    "faulty_records",
+    "first_alarm",
     "flagged_table",
     "healthy_records",
     "healthy_stretches",
+    "labelled",
     "life_summary",
     "separability",
 ]
 
-FM_SETTINGS: tuple[float | None, ...] = (None, 1.1, 1.21, 1.5, 2.0)
-"""f_m settings of the false-alarm table: data-derived (None), the paper's 1.21, others."""
+FM_SETTINGS: tuple[float, ...] = (1.1, 1.21, 1.5, 2.0)
+"""Fixed f_m of the false-alarm table, beside the data-derived one: the paper's 1.21, others."""
+PFA_SETTINGS: tuple[float, ...] = (1e-2, 1e-3, 1e-4)
+"""pfa of the false-alarm table for detectors under the ``false_alarm`` policy."""
 FM_CURVE = np.linspace(1.0, 3.0, 81)
 """f_m values of the false-alarm curves."""
+
+Decide = Callable[[Trace, Sequence[int]], tuple[NDArray[np.int8], ...]]
+"""C_dd of some records of a trace under one threshold setting."""
 
 
 @dataclass(frozen=True)
@@ -64,6 +76,11 @@ class LifeSummary:
     fractions: Mapping[str, NDArray[np.float64]]
     alarms: Mapping[str, int | None]
     """Index of each detector's first sustained alarm."""
+
+
+def first_alarm(result: CaseResult, detector: str) -> int | None:
+    """Record index of one detector's first sustained alarm on a case (None: never)."""
+    return first_sustained_alarm(flagged_fractions(result.traces[detector].cdd))
 
 
 def life_summary(result: CaseResult) -> LifeSummary:
@@ -158,6 +175,21 @@ def healthy_records(result: CaseResult) -> list[int]:
     return labelled + [i for i in life if i < end]
 
 
+def faulty_records(result: CaseResult) -> list[int]:
+    """Records of a case known or taken to be faulty.
+
+    Labelled faulty records, and the records of a run to failure from its
+    RMS-doubling record on (none if the RMS never doubles): the RMS rule's own
+    verdict, so on a run to failure a detection rate favours a level detector
+    by construction.
+    """
+    labelled = [i for i, r in enumerate(result.case.records) if r.condition is Condition.FAULTY]
+    if not any(r.condition is Condition.LIFE for r in result.case.records):
+        return labelled
+    doubling = rms_doubling(result.rms, learning_records=result.learning_records)
+    return labelled + ([] if doubling is None else list(range(doubling, len(result.rms))))
+
+
 @dataclass(frozen=True)
 class Stretch:
     """A healthy stretch: some records of one or several cases."""
@@ -190,9 +222,11 @@ _POOLED = {"spectraquest": "SpectraQuest healthy held-out, pooled"}
 
 
 def healthy_stretches(results: Mapping[str, Sequence[CaseResult]]) -> list[Stretch]:
-    """Every healthy stretch of the evaluation: one per case, SpectraQuest's cases pooled.
+    """Every healthy stretch of the evaluation: one per case, or per group of cases, pooled.
 
-    Cases without a healthy monitored revolution (nothing to count) are left out.
+    SpectraQuest's cases are pooled into one stretch; cases of one group (the
+    seeds of a simulated run) into one per group. Cases without a healthy
+    monitored revolution (nothing to count) are left out.
     """
     out = []
     for key, cases in results.items():
@@ -202,8 +236,20 @@ def healthy_stretches(results: Mapping[str, Sequence[CaseResult]]) -> list[Stret
             out.append(Stretch(_POOLED[key], tuple(parts)))
             continue
         template = _STRETCH_NAMES.get(key, key + ": {case}")
-        out.extend(Stretch(template.format(case=r.case.name), ((r, idx),)) for r, idx in parts)
+        groups: dict[str, list[tuple[CaseResult, tuple[int, ...]]]] = {}
+        for result, idx in parts:
+            groups.setdefault(result.case.group or result.case.name, []).append((result, idx))
+        for name, members in groups.items():
+            label = name if len(members) == 1 else f"{name}, {len(members)} seeds"
+            out.append(Stretch(template.format(case=label), tuple(members)))
     return out
+
+
+def labelled(stretch: Stretch) -> bool:
+    """Whether a stretch is labelled healthy (not a run to failure taken as healthy by its RMS)."""
+    return all(
+        r.case.records[i].condition is Condition.HEALTHY for r, idx in stretch.parts for i in idx
+    )
 
 
 def _monitored(result: CaseResult, record: int) -> bool:
@@ -212,36 +258,76 @@ def _monitored(result: CaseResult, record: int) -> bool:
 
 @dataclass(frozen=True)
 class FalseAlarmRow:
-    """One healthy stretch and detector: its false alarms under each f_m setting."""
+    """One healthy stretch and detector: its false alarms at its own threshold and others.
+
+    ``by_fm`` is filled for detectors under the paper's max · f_m only,
+    ``by_pfa`` for those under ``false_alarm`` only: a detector is never shown
+    at a setting its policy does not have.
+    """
 
     stretch: str
     detector: str
-    counts: Mapping[float | None, FalseAlarms]
-    derived_fm: tuple[float, float]
-    """Lowest and highest data-derived f_m over the stretch's parts."""
+    policy: str
+    own: FalseAlarms
+    """At the threshold the detector set itself (its policy's default setting)."""
+    by_fm: Mapping[float, FalseAlarms]
+    by_pfa: Mapping[float, FalseAlarms]
+    setting: tuple[float, float]
+    """Lowest and highest data-derived f_m over the stretch's parts (max_mean), or the
+    pfa (false_alarm); NaN for another policy."""
 
 
-def _counts(stretch: Stretch, detector: str, fm: float | None) -> FalseAlarms:
+def _counts(stretch: Stretch, detector: str, decide: Decide) -> FalseAlarms:
     total = FalseAlarms(0, 0, 0, 0)
     for result, records in stretch.parts:
-        flags = decisions(result.traces[detector], fm)
-        total = total + false_alarms([flags[i] for i in records])
+        total = total + false_alarms(decide(result.traces[detector], records))
     return total
 
 
+def _at_fm(fm: float | None) -> Decide:
+    return lambda trace, records: decisions(trace, fm, records)
+
+
+def _at_pfa(pfa: float) -> Decide:
+    return lambda trace, records: decisions_at_pfa(trace, pfa, records)
+
+
+def _setting(traces: Sequence[Trace]) -> tuple[float, float]:
+    policy = traces[0].policy_name
+    if policy == "max_mean":
+        fms = [derived_fm(t) for t in traces]
+        return min(fms), max(fms)
+    if policy == "false_alarm":
+        pfa = float(traces[0].policy["pfa"])
+        return pfa, pfa
+    return float("nan"), float("nan")
+
+
 def false_alarm_rows(
-    stretch: Stretch, settings: Sequence[float | None] = FM_SETTINGS
+    stretch: Stretch,
+    fms: Sequence[float] = FM_SETTINGS,
+    pfas: Sequence[float] = PFA_SETTINGS,
 ) -> list[FalseAlarmRow]:
     """The false-alarm table rows of one stretch, one per detector."""
     rows = []
     for detector in stretch.detectors():
-        fms = [derived_fm(r.traces[detector]) for r, _ in stretch.parts]
+        traces = [r.traces[detector] for r, _ in stretch.parts]
+        policy = traces[0].policy_name
+        by_fm = {}
+        if policy == "max_mean":
+            by_fm = {fm: _counts(stretch, detector, _at_fm(fm)) for fm in fms}
+        by_pfa = {}
+        if policy == "false_alarm":
+            by_pfa = {pfa: _counts(stretch, detector, _at_pfa(pfa)) for pfa in pfas}
         rows.append(
             FalseAlarmRow(
                 stretch=stretch.name,
                 detector=detector,
-                counts={fm: _counts(stretch, detector, fm) for fm in settings},
-                derived_fm=(min(fms), max(fms)),
+                policy=policy,
+                own=_counts(stretch, detector, _at_fm(None)),
+                by_fm=by_fm,
+                by_pfa=by_pfa,
+                setting=_setting(traces),
             )
         )
     return rows
@@ -250,9 +336,9 @@ def false_alarm_rows(
 def false_alarm_curve(
     stretch: Stretch, detector: str, fms: NDArray[np.float64] = FM_CURVE
 ) -> NDArray[np.float64]:
-    """The per-revolution false-alarm rate of a stretch at each f_m in ``fms``."""
+    """The per-revolution false-alarm rate of a stretch at each f_m (max_mean detectors only)."""
     rates = []
     for fm in fms:
-        rate = _counts(stretch, detector, float(fm)).per_revolution
+        rate = _counts(stretch, detector, _at_fm(float(fm))).per_revolution
         rates.append(np.nan if rate is None else rate)
     return np.array(rates, dtype=np.float64)

@@ -1,4 +1,9 @@
-"""A case through the replay: traces per record, and f_m changed exactly after the fact."""
+"""A case through the replay: traces per record, each detector's policy, settings changed exactly.
+
+f_m (for the detectors under the paper's max · f_m) and pfa (for those under
+``false_alarm``) are changed after the fact from the learning scores; these
+tests hold that to a real replay with the changed setting.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +16,9 @@ from gearwatch.agent.framing import Framing
 from gearwatch.agent.simulator import GearboxModel
 from gearwatch.offline.bench import write_run
 from gearwatch.offline.evaluation.datasets import (
+    DETECTORS,
+    NEED_TEETH,
+    SIM_VARIANTS,
     Case,
     Condition,
     Record,
@@ -19,11 +27,15 @@ from gearwatch.offline.evaluation.datasets import (
 )
 from gearwatch.offline.evaluation.period import hunting_period
 from gearwatch.offline.evaluation.runner import CaseResult, run_case
-from gearwatch.offline.evaluation.scoring import decisions, derived_fm
+from gearwatch.offline.evaluation.scoring import decisions, decisions_at_pfa, derived_fm, refit
 from gearwatch.server.pipeline_config import DetectorSpec
 from gearwatch.server.plugin_host import PluginHost
 
 REVOLUTIONS = 20
+FALSE_ALARM = {"gear_health", "gear_health_default"}
+"""The detectors under the ``false_alarm`` policy by default (``gear_health``, twice)."""
+LEARN = 2 * REVOLUTIONS + 5
+"""Enough for the TSA detectors: a 16-revolution window leaves 30 learning windows."""
 
 
 def _case(tmp_path: Path, detectors: tuple[DetectorSpec, ...]) -> Case:
@@ -34,7 +46,7 @@ def _case(tmp_path: Path, detectors: tuple[DetectorSpec, ...]) -> Case:
         Record(f"day {d}", p, framing, Condition.FAULTY if d >= 3 else Condition.HEALTHY)
         for d, p in enumerate(paths, start=1)
     )
-    return Case("small", records, REVOLUTIONS + 5, detectors)
+    return Case("small", records, LEARN, detectors)
 
 
 def _run(tmp_path: Path, detectors: tuple[DetectorSpec, ...], name: str) -> CaseResult:
@@ -49,20 +61,59 @@ def result(tmp_path: Path) -> CaseResult:
 
 def test_traces_split_learning_and_monitored_revolutions_by_record(result: CaseResult) -> None:
     assert result.revolutions.tolist() == [REVOLUTIONS] * 5
-    assert result.learning_records == 2  # 25 learning revolutions: day 1 and 5 of day 2
+    assert result.learning_records == 3  # 45 learning revolutions: days 1, 2 and 5 of day 3
     assert not result.errors
     for trace in result.traces.values():
-        assert trace.learning_scores.size == REVOLUTIONS + 5
-        assert [s.size for s in trace.scores] == [0, 15, 20, 20, 20]
-        assert [c.size for c in trace.cdd] == [0, 15, 20, 20, 20]
+        assert trace.learning_scores.size == LEARN
+        assert [s.size for s in trace.scores] == [0, 0, 15, 20, 20]
+        assert [c.size for c in trace.cdd] == [0, 0, 15, 20, 20]
     assert result.rms.shape == (5,) and np.all(result.rms > 0)
 
 
-def test_decisions_at_the_derived_fm_are_the_detectors_own(result: CaseResult) -> None:
+def test_every_detector_runs_with_teeth_and_the_mesh_ones_only_with_them() -> None:
+    with_teeth = [d.name for d in compared_detectors(pinion_teeth=20, wheel_teeth=21)]
+    without = [d.name for d in compared_detectors()]
+    assert with_teeth == list(DETECTORS)
+    assert set(with_teeth) - set(without) == NEED_TEETH | {"cepstrum"}
+    teeth = {d.name: d.params.get("teeth") for d in compared_detectors(pinion_teeth=32)}
+    assert teeth["gear_health"] == teeth["fm4"] == teeth["optimal_filter_residual"] == 32
+    assert teeth["optimal_filter"] is None and teeth["rms"] is None
+    # on a bearing rig gear_health is told there is no gear; its default twin is told nothing
+    bearing = {d.name: d.params for d in compared_detectors()}
+    assert bearing["gear_health"] == {"teeth": None}
+    assert bearing["gear_health_default"] == {} and "teeth" not in bearing["fm4"]
+
+
+def test_each_trace_records_the_policy_it_ran_under(result: CaseResult) -> None:
+    policies = {name: t.policy_name for name, t in result.traces.items()}
+    for name in FALSE_ALARM:
+        assert policies.pop(name) == "false_alarm"
+        assert result.traces[name].policy["pfa"] == pytest.approx(1e-3)
+    assert set(policies.values()) == {"max_mean"}
+
+
+def test_own_decisions_are_the_policy_refitted_on_the_learning_scores(result: CaseResult) -> None:
     for trace in result.traces.values():
-        for mine, theirs in zip(decisions(trace, None), trace.cdd, strict=True):
-            np.testing.assert_array_equal(mine, theirs)
-        assert derived_fm(trace) >= 1.0
+        threshold = refit(trace)
+        assert threshold.threshold_ == pytest.approx(trace.threshold, rel=1e-12)
+        for scores, theirs in zip(trace.scores, decisions(trace, None), strict=True):
+            np.testing.assert_array_equal(threshold.decide(scores), theirs)
+        if trace.policy_name == "max_mean":
+            assert derived_fm(trace) >= 1.0
+
+
+def test_a_false_alarm_detector_has_no_fm_to_change(result: CaseResult) -> None:
+    trace = result.traces["gear_health"]
+    with pytest.raises(ValueError, match="no f_m"):
+        decisions(trace, 1.21)
+    with pytest.raises(ValueError, match="no f_m"):
+        derived_fm(trace)
+    with pytest.raises(ValueError, match="no pfa"):
+        decisions_at_pfa(result.traces["optimal_filter"], 1e-2)
+
+
+def _max_mean(specs: tuple[DetectorSpec, ...]) -> tuple[DetectorSpec, ...]:
+    return tuple(s for s in specs if s.plugin != "gear_health")
 
 
 @pytest.mark.parametrize("fm", [1.0, 1.21, 1.5])
@@ -71,12 +122,28 @@ def test_decisions_at_another_fm_equal_a_replay_with_that_fm(
 ) -> None:
     fixed = tuple(
         DetectorSpec(s.name, s.plugin, {**s.params, "fm": fm})
-        for s in compared_detectors(pinion_teeth=20, wheel_teeth=21)
+        for s in _max_mean(compared_detectors(pinion_teeth=20, wheel_teeth=21))
     )
     rerun = _run(tmp_path, fixed, f"fixed-{fm}")
-    for name, trace in result.traces.items():
-        for mine, theirs in zip(decisions(trace, fm), rerun.traces[name].cdd, strict=True):
-            np.testing.assert_array_equal(mine, theirs)
+    assert set(rerun.traces) == set(result.traces) - FALSE_ALARM
+    for name, trace in rerun.traces.items():
+        mine = decisions(result.traces[name], fm)
+        for a, b in zip(mine, trace.cdd, strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("pfa", [1e-2, 1e-4])
+def test_decisions_at_another_pfa_equal_a_replay_with_that_pfa(
+    tmp_path: Path, result: CaseResult, pfa: float
+) -> None:
+    spec = DetectorSpec(
+        "gear_health", "gear_health", {"teeth": 20}, {"policy": "false_alarm", "pfa": pfa}
+    )
+    rerun = _run(tmp_path, (spec,), f"pfa-{pfa}")
+    mine = decisions_at_pfa(result.traces["gear_health"], pfa)
+    for a, b in zip(mine, rerun.traces["gear_health"].cdd, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert rerun.traces["gear_health"].policy["pfa"] == pfa
 
 
 def test_records_with_different_framings_share_one_replay(tmp_path: Path) -> None:
@@ -95,17 +162,26 @@ def test_records_with_different_framings_share_one_replay(tmp_path: Path) -> Non
     assert sum(s.size for s in result.traces["kurtosis"].scores) == 78 - 20
 
 
-def test_simulated_data_set_labels_days_from_the_spall_onset(tmp_path: Path) -> None:
-    data = simulated(tmp_path)
-    faulty, twin = data.cases
+def test_simulated_data_set_has_every_variant_per_seed(tmp_path: Path) -> None:
+    data = simulated(tmp_path, seeds=(3, 4))
+    assert [c.group for c in data.cases] == list(SIM_VARIANTS) * 2
+    assert [c.name for c in data.cases][:2] == ["spall from day 6, seed 3", "healthy twin, seed 3"]
+    faulty, twin, up, down = data.cases[:4]
     assert [r.condition for r in faulty.records[4:7]] == [
         Condition.HEALTHY,
         Condition.FAULTY,
         Condition.FAULTY,
     ]
-    assert {r.condition for r in twin.records} == {Condition.HEALTHY}
+    for case in (twin, up, down):
+        assert {r.condition for r in case.records} == {Condition.HEALTHY}
     assert faulty.learn_revolutions == 50
-    assert [d.name for d in faulty.detectors][-1] == "cepstrum"
+    assert [d.name for d in faulty.detectors] == list(DETECTORS)
+    # the drifting twins differ from the steady one by their gain alone
+    gains = [SIM_VARIANTS[c.group].gain(12.0) for c in (twin, up, down)]
+    assert gains[1] > gains[0] > 1.0 > gains[2]
+    assert abs(gains[1] - 1.0) <= 0.02 and abs(gains[2] - 1.0) <= 0.02
+    steady, moved = (np.load(c.records[-1].path) for c in (twin, up))
+    np.testing.assert_allclose(moved / steady, gains[1] / gains[0], rtol=1e-5)
 
 
 def test_hunting_period_finds_a_fractional_period() -> None:

@@ -1,4 +1,7 @@
-"""The evaluation's definitions on hand-made sequences: sustained alarm, RMS doubling, rates."""
+"""The evaluation's definitions on hand-made sequences: sustained alarm, RMS doubling, rates.
+
+And how each threshold policy's decisions are recomputed at another setting.
+"""
 
 from __future__ import annotations
 
@@ -7,12 +10,18 @@ import itertools
 import numpy as np
 import pytest
 
+from gearwatch.offline.evaluation.runner import Trace
 from gearwatch.offline.evaluation.scoring import (
     FalseAlarms,
     auc,
+    decisions,
+    decisions_at_pfa,
+    derived_fm,
     false_alarms,
     first_sustained_alarm,
     flagged_fractions,
+    record_flagged,
+    refit,
     rms_doubling,
 )
 
@@ -181,3 +190,38 @@ def test_auc_agrees_with_counting_pairs() -> None:
 def test_auc_needs_both_classes() -> None:
     with pytest.raises(ValueError):
         auc(_f(), _f(1.0))
+
+
+# -- per record, and the policies ------------------------------------------------------------
+
+
+def test_a_record_is_flagged_from_half_its_revolutions() -> None:
+    assert record_flagged(_f(0.49, 0.5, 1.0, NAN)).tolist()[:3] == [0.0, 1.0, 1.0]
+    assert np.isnan(record_flagged(_f(NAN))[0])
+
+
+def _trace(policy: dict[str, object]) -> Trace:
+    learning = np.array([1.0, 2.0, 3.0, NAN])  # NaN: a pending revolution, ignored
+    scores = (_f(), _f(4.4, 4.5, 9.0))
+    return Trace("d", learning, 4.5, scores, (_flags(), _flags(0, 1, 1)), policy)
+
+
+def test_decisions_at_another_fm_follow_max_times_fm() -> None:
+    trace = _trace({"policy": "max_mean", "fm": None})
+    assert [d.tolist() for d in decisions(trace, None)] == [[], [0, 1, 1]]
+    assert [d.tolist() for d in decisions(trace, 2.0)] == [[], [0, 0, 1]]  # S_d = 3 · 2
+    assert [d.tolist() for d in decisions(trace, 1.0, [1])] == [[1, 1, 1]]
+    assert derived_fm(trace) == pytest.approx(1.5)
+
+
+def test_a_detector_under_the_false_alarm_policy_is_never_given_an_fm() -> None:
+    trace = _trace({"policy": "false_alarm", "pfa": 1e-3, "distribution": "empirical"})
+    assert [d.tolist() for d in decisions(trace, None)] == [[], [0, 1, 1]]  # its own
+    for call in (lambda: decisions(trace, 1.21), lambda: derived_fm(trace)):
+        with pytest.raises(ValueError, match="no f_m"):
+            call()
+    # empirical at pfa 0.25 with 3 scores: the k = ⌈4 · 0.75⌉ = 3rd smallest, 3.0
+    assert refit(trace, pfa=0.25).threshold_ == 3.0
+    assert [d.tolist() for d in decisions_at_pfa(trace, 0.25)] == [[], [1, 1, 1]]
+    with pytest.raises(ValueError, match="no pfa"):
+        decisions_at_pfa(_trace({"policy": "max_mean", "fm": None}), 0.25)
