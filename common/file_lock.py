@@ -9,11 +9,13 @@ holder's pid, host and start time for the message.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
 import socket
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO
 
@@ -75,13 +77,25 @@ class ExclusiveFileLock:
             holder = handle.read()
             handle.close()
             raise LockHeldError(self.path, _holder_text(holder)) from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(
-            json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": time.time()})
-        )
-        handle.flush()
         self._file = handle
+        self._write_holder(handle.fileno())
+
+    @staticmethod
+    def _write_holder(fd: int, pwrite: Callable[[int, bytes, int], int] = os.pwrite) -> None:
+        """Record who holds the lock, best effort: it only feeds the "in use" message.
+
+        Written on the descriptor, unbuffered: a full disk must not keep a
+        process from taking a lock it holds (the agent's drop-oldest policy is
+        what frees room on a full disk), and a write left in a buffer would
+        fail again at every later flush. A failed write leaves the file empty.
+        """
+        holder = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time()}
+        try:
+            os.ftruncate(fd, 0)
+            pwrite(fd, json.dumps(holder).encode(), 0)
+        except OSError:
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, 0)
 
     def release(self) -> None:
         """Drop the lock (the holder's details are cleared first); idempotent."""
@@ -89,6 +103,7 @@ class ExclusiveFileLock:
             return
         handle, self._file = self._file, None
         try:
-            handle.truncate(0)
+            with contextlib.suppress(OSError):  # the details only feed a message
+                os.ftruncate(handle.fileno(), 0)
         finally:
             handle.close()  # closing the file drops the flock

@@ -11,13 +11,8 @@ is a directory of segment files, oldest first, and one small metadata file::
       00000000000000000000.seg      records 0, 1, 2, ... (the name is the first)
       00000000000000004096.seg      ...
 
-A segment starts with an 8-byte header (``GWSEG`` and a format version) and
-holds records back to back, each::
-
-    magic "GWr1" (4) | length (u32) | sequence (u64) | CRC-32 (u32) | payload (length bytes)
-
-all little-endian, the CRC-32 taken over length, sequence and payload. The
-magic lets recovery find the next record after a damaged one.
+Segments hold checksummed records back to back (`record_format` has the
+bytes); the metadata file carries a checksum of its own (`meta`).
 
 Recovery (on open) reads every segment: each intact record is kept, each
 damaged one is counted and skipped. The damage a crash can leave is a *torn
@@ -32,7 +27,11 @@ the oldest segment is deleted (about a sixteenth of the buffer at a time, at
 most 16 MiB) and its records not yet acknowledged become a `Gap` of reason
 ``buffer_full``, logged here and reported to the server, which counts it in
 ``gearwatch_frames_dropped_total``. A live sensor cannot be paused, so when the
-outage outlasts the buffer the oldest revolutions give way to the newest.
+outage outlasts the buffer the oldest revolutions give way to the newest. The
+same holds when the *disk* fills before ``max_bytes`` (ENOSPC, EDQUOT, another
+program's files): the oldest segment goes, the last one is emptied in place if
+it is the only one, and a revolution that fits nowhere becomes a gap itself;
+the agent never stops for a full disk, and restarts on one.
 
 Durability, `FsyncPolicy`:
 
@@ -62,10 +61,7 @@ from __future__ import annotations
 
 import enum
 import logging
-import os
 import time
-from bisect import bisect_right
-from dataclasses import dataclass
 from pathlib import Path
 
 from gearwatch.agent.disk_buffer.meta import (
@@ -82,17 +78,12 @@ from gearwatch.agent.disk_buffer.meta import (
 from gearwatch.agent.disk_buffer.record_format import (
     RECORD_OVERHEAD,
     SEGMENT_HEADER,
-    SEGMENT_SUFFIX,
     Segment,
     encode_record,
-    fsync_directory,
-    is_segment_name,
-    parse_record,
-    read_header_length,
-    segment_name,
-    write_all,
 )
-from gearwatch.agent.disk_buffer.recovery import recover
+from gearwatch.agent.disk_buffer.recovery import Recovery, recover
+from gearwatch.agent.disk_buffer.segment_files import SegmentFiles, segment_files
+from gearwatch.agent.disk_buffer.space import DiskFull, check_room, is_disk_full
 
 __all__ = [
     "BATCH_SYNC_SECONDS",
@@ -124,31 +115,6 @@ class FsyncPolicy(enum.StrEnum):
     ALWAYS = "always"
     BATCH = "batch"
     NEVER = "never"
-
-
-@dataclass(frozen=True)
-class Recovery:
-    """What opening the buffer found.
-
-    Attributes
-    ----------
-    records : int
-        Intact records kept (acknowledged ones included, until their segment goes).
-    pending : int
-        Of those, the ones not known to be acknowledged.
-    damaged : int
-        Records found damaged and skipped (a torn tail counts one).
-    torn_bytes : int
-        Bytes cut off the end of the last segment.
-    segments : int
-        Segment files read.
-    """
-
-    records: int
-    pending: int
-    damaged: int
-    torn_bytes: int
-    segments: int
 
 
 class DiskBuffer:
@@ -217,19 +183,19 @@ class DiskBuffer:
         if self.segment_bytes < len(SEGMENT_HEADER) + RECORD_OVERHEAD + 1:
             raise ValueError(f"segment_bytes {self.segment_bytes} cannot hold a record")
         self.owner = owner
-        self._segments: list[Segment] = []
-        self._fds: dict[Path, int] = {}
-        self._active_fd = -1
+        self._files = SegmentFiles(self.directory, flush=self.fsync is not FsyncPolicy.NEVER)
         self._dirty = False
         self._synced_at = time.monotonic()
         self._meta_written = 0.0
+        self._meta_stale = False  # a write failed on a full disk: the next one is forced
+        self._disk_full = DiskFull(self.directory)
         self.dropped = 0
         """Records deleted unacknowledged to make room (over this object's life)."""
         self.damaged = 0
         """Records found damaged, on opening or later on reading."""
         self._lock = lock_directory(self.directory)
         try:
-            files = self._segment_files()
+            files = segment_files(self.directory)
             self._meta = read_meta(self.directory, owner, has_segments=bool(files))
             self.recovery = self._recover(files)
         except BaseException:
@@ -238,27 +204,22 @@ class DiskBuffer:
 
     # -- opening -------------------------------------------------------------------
 
-    def _segment_files(self) -> list[Path]:
-        files = []
-        for path in self.directory.glob("*" + SEGMENT_SUFFIX):
-            if is_segment_name(path):
-                files.append(path)
-            else:
-                log.warning("%s: not a segment name, ignored", path)
-        return sorted(files, key=lambda p: int(p.stem))
-
     def _recover(self, files: list[Path]) -> Recovery:
         """Read every segment back (`recovery.recover`), then open for appends."""
         found = recover(self.directory, files, self._meta)
-        self._segments = found.segments
+        self._files.adopt(found.segments)
         self.damaged = found.damaged
-        self._write_meta(durable=True)  # before the first segment: see read_meta
-        if not self._segments:
-            self._roll()
-        else:
-            self._open_active()
         records = sum(self.count(s.first, s.end - 1) for s in self._segments)
         recovery = Recovery(records, self.held, found.damaged, found.torn_bytes, len(files))
+        written = self._store_meta(durable=True)  # on a full disk, drops the oldest first
+        if not self._segments:
+            if not written:  # the metadata comes before the first segment: see read_meta
+                raise DiskBufferError(
+                    f"{self.directory}: the disk is full and the buffer holds nothing to drop: "
+                    "free some space on it"
+                )
+            self._roll()
+        check_room(self.directory, self.size_bytes, self.max_bytes, self.segment_bytes)
         if files:
             log.log(
                 logging.WARNING if found.damaged else logging.INFO,
@@ -272,6 +233,10 @@ class DiskBuffer:
         return recovery
 
     # -- state -----------------------------------------------------------------------
+
+    @property
+    def _segments(self) -> list[Segment]:
+        return self._files.segments
 
     @property
     def next_sequence(self) -> int:
@@ -297,7 +262,7 @@ class DiskBuffer:
     @property
     def size_bytes(self) -> int:
         """Bytes the segment files take."""
-        return sum(s.size for s in self._segments)
+        return self._files.size_bytes
 
     @property
     def offset(self) -> int | None:
@@ -307,7 +272,11 @@ class DiskBuffer:
     @offset.setter
     def offset(self, value: int) -> None:
         self._meta.offset = int(value)
-        self._write_meta(durable=True)
+        if not self._store_meta(durable=True):  # a lost offset would renumber sent records
+            raise DiskBufferError(
+                f"{self.directory}: the disk is full and the numbering offset cannot be "
+                "recorded: free some space on it"
+            )
 
     @property
     def gaps(self) -> list[Gap]:
@@ -317,7 +286,14 @@ class DiskBuffer:
     # -- writing ---------------------------------------------------------------------
 
     def append(self, payload: bytes) -> int:
-        """Write one record and return its number; may first drop the oldest segment."""
+        """Write one record and return its number; may first drop the oldest segment.
+
+        The oldest segment goes when the record would take the buffer past
+        ``max_bytes``, and also when the disk itself is full (ENOSPC, EDQUOT):
+        a live sensor cannot wait for an operator. If even an emptied buffer
+        has no room (another program filled the disk), the record's number
+        becomes a ``buffer_full`` gap, so the server still hears of it.
+        """
         sequence = self._meta.next
         record = encode_record(sequence, payload)
         if len(SEGMENT_HEADER) + len(record) > self.segment_bytes:
@@ -325,14 +301,8 @@ class DiskBuffer:
                 f"a record of {len(payload)} bytes does not fit a segment of "
                 f"{self.segment_bytes} bytes (raise max_bytes)"
             )
-        if self._segments[-1].size + len(record) > self.segment_bytes:
-            self._roll()
-        while self.size_bytes + len(record) > self.max_bytes and len(self._segments) > 1:
-            self._drop_oldest()
-        active = self._segments[-1]
-        write_all(self._active_fd, record)
-        active.offsets.append(active.size)
-        active.size += len(record)
+        if not self._place(record):
+            self._lose(sequence)
         self._meta.next = sequence + 1
         self._dirty = True
         if self.fsync is FsyncPolicy.ALWAYS or (
@@ -342,59 +312,103 @@ class DiskBuffer:
             self.sync()  # batch: also while no batch leaves (an outage)
         return sequence
 
+    def _place(self, record: bytes) -> bool:
+        """Write ``record`` at the end of the log, making room; False if the disk has none."""
+        first_try = True
+        while True:
+            try:
+                if self._segments[-1].size + len(record) > self.segment_bytes:
+                    self._roll()
+                while self.size_bytes + len(record) > self.max_bytes and len(self._segments) > 1:
+                    self._drop_oldest("buffer full")
+                self._files.write(record)
+            except OSError as exc:
+                if not is_disk_full(exc):
+                    raise
+                first_try = False
+                if not self._make_room():
+                    return False
+                continue
+            if first_try:
+                self._disk_full.end(self.dropped)
+            return True
+
+    def _make_room(self) -> bool:
+        """The disk is full: drop the oldest records (the active segment's last); False if none."""
+        self._disk_full.begin(self.dropped, self.size_bytes)
+        if len(self._segments) > 1:
+            self._drop_oldest("disk full")
+            return True
+        if not self._segments or self.count(self._segments[0].first, self._meta.next - 1) == 0:
+            return False
+        self._empty_active()
+        return True
+
+    def _empty_active(self) -> None:
+        """Drop the only segment's records: truncated, renamed after `next_sequence` (no space)."""
+        active = self._segments[-1]
+        self._gap_for(active.first, active.end - 1, "disk full")
+        written = self._store_meta(durable=True, make_room=False)
+        self._files.empty_active(self._meta.next)
+        if not written:
+            self._store_meta(durable=True, make_room=False)
+
+    def _lose(self, sequence: int) -> None:
+        """No room even in an empty buffer: record ``sequence`` is lost, as a counted gap."""
+        self._files.skip()  # its number stays taken in the segment
+        self._meta.next = sequence + 1  # before the gap is written: gaps lie below next
+        add_gap(self._meta, Gap(sequence, sequence, BUFFER_FULL))
+        self.dropped += 1
+        self._store_meta(durable=True, make_room=False)
+
     def sync(self) -> None:
         """Force appended records to the disk, unless the policy is ``never``."""
         if self._dirty and self.fsync is not FsyncPolicy.NEVER:
-            os.fsync(self._active_fd)
+            self._files.sync()
             self._synced_at = time.monotonic()
         self._dirty = False
 
-    def _open_active(self) -> None:
-        active = self._segments[-1]
-        self._active_fd = os.open(active.path, os.O_RDWR | os.O_APPEND)
-        self._fds[active.path] = self._active_fd
-
     def _roll(self) -> None:
         """Start a new segment whose first record will be `next_sequence`."""
-        if self._active_fd >= 0:
+        if self._segments:
             self.sync()
-        path = self.directory / segment_name(self._meta.next)
-        fd = os.open(path, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_TRUNC, 0o640)
-        write_all(fd, SEGMENT_HEADER)
-        if self.fsync is not FsyncPolicy.NEVER:
-            os.fsync(fd)
-            fsync_directory(self.directory)
-        self._segments.append(Segment(self._meta.next, path, len(SEGMENT_HEADER)))
-        self._fds[path] = fd
-        self._active_fd = fd
+        self._files.roll(self._meta.next)
 
-    def _drop_oldest(self) -> None:
-        """Delete the oldest segment; its unacknowledged records become a ``buffer_full`` gap."""
+    def _drop_oldest(self, cause: str) -> None:
+        """Delete the oldest segment; its unacknowledged records become a ``buffer_full`` gap.
+
+        The gap is made durable first, so a crash cannot forget it. On a full
+        disk that write may fail: the segment goes anyway (that frees the
+        room) and the write follows; a crash in between leaves numbers missing
+        below the oldest segment, which recovery reports as ``buffer_full``.
+        """
         oldest = self._segments[0]
-        lo = max(oldest.first, self._meta.acked + 1)
-        hi = oldest.end - 1
-        if lo <= hi:
-            lost = self.count(lo, hi)
-            add_gap(self._meta, Gap(lo, hi, BUFFER_FULL))
-            self.dropped += lost
-            self._write_meta(durable=True)  # the gap first: a crash must not forget it
-            log.warning(
-                "%s: buffer full (%d bytes): dropped the %d oldest unacknowledged revolutions, "
-                "numbers %d to %d",
-                self.directory,
-                self.max_bytes,
-                lost,
-                lo,
-                hi,
-            )
-        self._delete(oldest)
+        fresh = self._gap_for(max(oldest.first, self._meta.acked + 1), oldest.end - 1, cause)
+        written = not fresh or self._store_meta(durable=True, make_room=False)
+        self._files.delete(oldest)
+        if not written:
+            self._store_meta(durable=True, make_room=False)
 
-    def _delete(self, segment: Segment) -> None:
-        fd = self._fds.pop(segment.path, None)
-        if fd is not None:
-            os.close(fd)
-        segment.path.unlink(missing_ok=True)
-        self._segments.remove(segment)
+    def _gap_for(self, lo: int, hi: int, cause: str) -> int:
+        """Make the held records ``lo..hi`` a ``buffer_full`` gap, logged; returns how many."""
+        lo = max(lo, self._meta.acked + 1)
+        lost = self.count(lo, hi) if lo <= hi else 0
+        if not lost:
+            return 0
+        again = cause == "disk full" and self._disk_full.dropped_already(self.dropped)
+        add_gap(self._meta, Gap(lo, hi, BUFFER_FULL))
+        self.dropped += lost
+        log.log(
+            logging.DEBUG if again else logging.WARNING,
+            "%s: %s (%d bytes): dropped the %d oldest unacknowledged revolutions, %d to %d",
+            self.directory,
+            cause,
+            self.size_bytes if cause == "disk full" else self.max_bytes,
+            lost,
+            lo,
+            hi,
+        )
+        return lost
 
     def _note_damage(self, lo: int, hi: int) -> int:
         """Report damaged numbers as a gap; returns how many were not known before."""
@@ -415,13 +429,16 @@ class DiskBuffer:
         out: list[tuple[int, bytes]] = []
         used = 0
         start = max(start, self.first_sequence)
-        index = max(0, bisect_right([s.first for s in self._segments], start) - 1)
-        for segment in self._segments[index:]:
+        for segment in self._segments[self._files.index(start) :]:
             for sequence in range(max(start, segment.first), segment.end):
                 if len(out) >= most:
                     return out
-                payload = self._read_one(segment, sequence)
-                if payload is None:
+                if segment.offsets[sequence - segment.first] < 0:
+                    continue  # a known hole
+                payload = self._files.read_one(segment, sequence)
+                if payload is None:  # damaged since it was written
+                    self.damaged += self._note_damage(sequence, sequence)
+                    self._write_meta(durable=True)
                     continue
                 used += len(payload) + RECORD_OVERHEAD
                 if out and used > max_bytes:
@@ -429,57 +446,69 @@ class DiskBuffer:
                 out.append((sequence, payload))
         return out
 
-    def _read_one(self, segment: Segment, sequence: int) -> bytes | None:
-        position = segment.offsets[sequence - segment.first]
-        if position < 0:
-            return None
-        fd = self._fds.get(segment.path)
-        if fd is None:
-            fd = self._fds[segment.path] = os.open(segment.path, os.O_RDONLY)
-        header = os.pread(fd, RECORD_OVERHEAD, position)
-        data = header + os.pread(fd, read_header_length(header), position + RECORD_OVERHEAD)
-        parsed = parse_record(data, 0)
-        if parsed is None or parsed[0] != sequence:
-            segment.offsets[sequence - segment.first] = -1
-            self.damaged += self._note_damage(sequence, sequence)
-            self._write_meta(durable=True)
-            return None
-        return data[RECORD_OVERHEAD:]
-
     def count(self, lo: int, hi: int) -> int:
         """Intact records numbered ``lo`` to ``hi`` inclusive."""
-        total = 0
-        for segment in self._segments:
-            a, b = max(lo, segment.first), min(hi, segment.end - 1)
-            if a <= b:
-                window = segment.offsets[a - segment.first : b - segment.first + 1]
-                total += len(window) - window.count(-1)
-        return total
+        return self._files.count(lo, hi)
 
     def release(self, upto: int) -> None:
         """The server has every record up to ``upto``: forget them (whole segments go)."""
         if upto <= self._meta.acked:
             return
         self._meta.acked = min(upto, self._meta.next - 1)
-        while len(self._segments) > 1 and self._segments[0].end - 1 <= self._meta.acked:
-            self._delete(self._segments[0])
+        done = [s for s in self._segments[:-1] if s.end - 1 <= self._meta.acked]
+        if done:  # durable first: numbers below the oldest segment are acked or a gap
+            self._store_meta(durable=True, make_room=False)
+        for segment in done:
+            self._files.delete(segment)
+        if done and self._meta_stale:
+            self._store_meta(durable=True, make_room=False)
         self._write_meta(durable=False)
 
     def settle_gaps(self, upto: int) -> None:
-        """The server has accounted for every number up to ``upto``: forget those gaps."""
+        """The server has accounted for every number up to ``upto``: forget those gaps.
+
+        A settled gap right after the acknowledged position moves it past the
+        gap (no record lies in a gap), so that numbers below the oldest
+        segment stay acknowledged or in a gap (`recovery` relies on it).
+        """
         gaps = self._meta.gaps
         kept = [Gap(max(g.first, upto + 1), g.last, g.reason) for g in gaps if g.last > upto]
         if kept != gaps:
+            for gap in sorted(gaps, key=lambda g: g.first):
+                if gap.first <= self._meta.acked + 1 <= gap.last:
+                    self._meta.acked = min(gap.last, upto, self._meta.next - 1)
             self._meta.gaps = kept
             self._write_meta(durable=True)
 
     # -- metadata and closing -----------------------------------------------------------
 
     def _write_meta(self, *, durable: bool) -> None:
-        now = time.monotonic()
-        if durable or now - self._meta_written >= _META_INTERVAL:
-            write_meta(self.directory, self._meta, durable=durable)
-            self._meta_written = now
+        """Write the metadata if ``durable``, stale, or not written for `_META_INTERVAL`."""
+        if durable or self._meta_stale or time.monotonic() - self._meta_written >= _META_INTERVAL:
+            self._store_meta(durable=durable or self._meta_stale, make_room=False)
+
+    def _store_meta(self, *, durable: bool, make_room: bool = True) -> bool:
+        """Write the metadata now; on a full disk drop the oldest records first if ``make_room``.
+
+        Returns False if the disk had no room: the metadata is then stale, and
+        the next write of any kind is forced (what it lacks is rebuilt by
+        recovery after a crash: see `_drop_oldest`).
+        """
+        while True:
+            try:
+                write_meta(self.directory, self._meta, durable=durable)
+            except OSError as exc:
+                if not is_disk_full(exc):
+                    raise
+                if make_room and self._make_room():
+                    continue
+                if not (self._meta_stale or self._disk_full.active):
+                    log.warning("%s: the disk is full: metadata not written yet", self.directory)
+                self._meta_stale = True
+                return False
+            self._meta_stale = False
+            self._meta_written = time.monotonic()
+            return True
 
     def close(self) -> None:
         """Sync, write the metadata and release the folder; idempotent."""
@@ -488,12 +517,9 @@ class DiskBuffer:
         try:
             if self._segments:
                 self.sync()
-                self._write_meta(durable=True)
+                self._store_meta(durable=True, make_room=False)
         finally:
-            for fd in self._fds.values():
-                os.close(fd)
-            self._fds.clear()
-            self._active_fd = -1
+            self._files.close()
             self._lock.release()
 
     def __enter__(self) -> DiskBuffer:

@@ -1,8 +1,16 @@
 """The disk buffer's bytes: segment header, checksummed records, and the scan that finds them.
 
+A segment starts with an 8-byte header (``GWSEG`` and a format version) and
+holds records back to back, each::
+
+    magic "GWr1" (4) | length (u32) | sequence (u64) | CRC-32 (u32) | payload (length bytes)
+
+all little-endian, the CRC-32 taken over length, sequence and payload. The
+magic lets recovery find the next record after a damaged one.
+
 Pure functions over ``bytes``, so the format can be read (and tested) without
-a buffer around it. `gearwatch.agent.disk_buffer` describes the layout and
-what recovery does with what `scan_segment` finds.
+a buffer around it. `gearwatch.agent.disk_buffer` says what recovery does
+with what `scan_segment` finds.
 """
 
 from __future__ import annotations

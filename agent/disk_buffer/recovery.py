@@ -15,12 +15,37 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from gearwatch.agent.disk_buffer.meta import Meta, note_damage
+from gearwatch.agent.disk_buffer.meta import BUFFER_FULL, Meta, note_damage, note_lost
 from gearwatch.agent.disk_buffer.record_format import SEGMENT_HEADER, Scan, Segment, scan_segment
 
-__all__ = ["Recovered", "recover"]
+__all__ = ["Recovered", "Recovery", "recover"]
 
 log = logging.getLogger("gearwatch.agent.disk_buffer")
+
+
+@dataclass(frozen=True)
+class Recovery:
+    """What opening the buffer found.
+
+    Attributes
+    ----------
+    records : int
+        Intact records kept (acknowledged ones included, until their segment goes).
+    pending : int
+        Of those, the ones not known to be acknowledged.
+    damaged : int
+        Records found damaged and skipped (a torn tail counts one).
+    torn_bytes : int
+        Bytes cut off the end of the last segment.
+    segments : int
+        Segment files read.
+    """
+
+    records: int
+    pending: int
+    damaged: int
+    torn_bytes: int
+    segments: int
 
 
 @dataclass(frozen=True)
@@ -84,6 +109,25 @@ def _cut_tail(directory: Path, meta: Meta, segment: Segment, scan: Scan) -> tupl
     return cut, lost
 
 
+def _missing_below(directory: Path, meta: Meta, first: int) -> None:
+    """Numbers below the oldest segment neither acknowledged nor in a gap: ``buffer_full``.
+
+    A buffer records a dropped segment's gap before deleting it, and the
+    acknowledged position before deleting acknowledged ones; only a crash on
+    a full disk between a deletion and the metadata write after it, or an
+    operator deleting the oldest segment by hand to free space, leaves such
+    numbers, and either way their records are gone.
+    """
+    for a, b in note_lost(meta, meta.acked + 1, first - 1, BUFFER_FULL):
+        log.warning(
+            "%s: records %d to %d missing below the oldest segment (deleted to free space): "
+            "reported as lost",
+            directory,
+            a,
+            b,
+        )
+
+
 def recover(directory: Path, files: list[Path], meta: Meta) -> Recovered:
     """Read ``files`` (the segments, oldest first); updates ``meta.next`` and its gaps."""
     segments: list[Segment] = []
@@ -106,5 +150,7 @@ def recover(directory: Path, files: list[Path], meta: Meta) -> Recovered:
         segments.append(segment)
     if expected is not None and meta.next > expected:  # records lost without a trace
         damaged += _damage(directory, meta, expected, meta.next - 1)
+    if segments:
+        _missing_below(directory, meta, segments[0].first)
     meta.next = max(meta.next, expected or 0)
     return Recovered(segments, damaged, torn_bytes)

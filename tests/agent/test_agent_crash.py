@@ -1,5 +1,9 @@
 """Must-show: kill -9 the agent at random points, corrupt its buffer's tail, restart it.
 
+And (issue 13, item 8) the same agent on a disk smaller than its buffer: it
+drops its oldest revolutions, is killed, restarts on the full disk, and
+finally delivers the rest with every dropped number counted by the server.
+
 A real ``gearwatch-agent`` writes simulated revolutions into its disk buffer
 (``fsync: always``, so most of its time is spent inside a write or an fsync,
 where the kills land) while no server is up. It is killed with SIGKILL after a
@@ -16,8 +20,11 @@ from __future__ import annotations
 
 import random
 import re
+import shutil
 import struct
+import subprocess
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -40,14 +47,23 @@ RECOVERED = re.compile(
 )
 
 
-def _config(path: Path, port: int, buffer: Path) -> Path:
+def _config(
+    path: Path,
+    port: int,
+    buffer: Path,
+    *,
+    revolutions: int = 600,
+    max_bytes: int = 16 << 20,
+    fsync: str = "always",
+) -> Path:
     path.write_text(
         f"""
 server: 127.0.0.1:{port}
 asset: gb-crash
-source: {{type: simulator, rate: max, seed: 1, spall_onset_day: null, max_revolutions: 600}}
+source: {{type: simulator, rate: max, seed: 1, spall_onset_day: null,
+          max_revolutions: {revolutions}}}
 framing: {{samples_per_rev: 1200, rpm: 1000}}
-buffer: {{type: disk, path: {buffer}, max_bytes: 16777216, fsync: always}}
+buffer: {{type: disk, path: {buffer}, max_bytes: {max_bytes}, fsync: {fsync}}}
 connect_timeout_seconds: 600
 """
     )
@@ -178,3 +194,76 @@ def test_kill_9_the_agent_and_corrupt_its_buffer(tmp_path: Path) -> None:
     assert (reported or 0) == expected_damaged  # damaged in place: reported, once each
     # the rest applied once each
     assert record.revolutions + expected_damaged + int(full or 0) == next_number
+
+
+DISK_BYTES = 8 << 20  # the buffer is configured for 64 MiB: only the disk can fill
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path) -> Iterator[Path]:
+    """An 8 MiB tmpfs mounted for the test (skipped where mounting is not allowed)."""
+    folder = tmp_path / "disk"
+    folder.mkdir()
+    if shutil.which("mount") is None or (
+        subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={DISK_BYTES}", "tmpfs", str(folder)],
+            capture_output=True,
+            check=False,
+        ).returncode
+    ):
+        pytest.skip("cannot mount a small tmpfs here (needs root and mount)")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", "-l", str(folder)], check=False)
+
+
+def _wait_for_log(agent: ChildProcess, text: str, after: int = 0) -> None:
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline:
+        if text in agent.log_text()[after:]:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"no {text!r} in the log: {agent.log_text()[-2000:]}")
+
+
+def test_an_agent_on_a_full_disk_drops_the_oldest_and_restarts(
+    tmp_path: Path, small_disk: Path
+) -> None:
+    port, buffer = free_port(), small_disk / "buffer"
+    config = _config(
+        tmp_path / "agent.yaml", port, buffer, revolutions=3000, max_bytes=64 << 20, fsync="batch"
+    )
+    for index in range(2):  # filled, killed; restarted on the full disk, filled again, killed
+        agent = _agent(config, tmp_path / f"agent-{index}.log")
+        agent.start()
+        try:
+            _wait_for_log(agent, "the disk is full")
+            _wait_for_log(agent, "dropped the", after=agent.log_text().index("the disk is full"))
+        finally:
+            agent.kill9()
+        if index:
+            assert RECOVERED.search(agent.log_text()), agent.log_text()[-2000:]
+        assert "Traceback" not in agent.log_text()
+
+    state = tmp_path / "state.sqlite"
+    server = load_server_config(
+        None, {"grpc_listen": f"127.0.0.1:{port}", "metrics_listen": "127.0.0.1:0", "state": state}
+    )
+    registry = CollectorRegistry()
+    with ServerApp(server, registry=registry, host=PluginHost(autoload=False)):
+        final = _agent(config, tmp_path / "agent-final.log")
+        final.start()
+        code = final.wait(WAIT * 2)
+        if code is None:
+            final.kill9()
+        assert code == 0, final.log_text()[-2000:]
+        full = registry.get_sample_value(
+            "gearwatch_frames_dropped_total", {"asset": "gb-crash", "reason": "buffer_full"}
+        )
+    next_number, held, _ = buffer_position(buffer, "gb-crash")
+    with SqliteStateStore(state) as store:
+        record = store.load("gb-crash")
+    assert record is not None and held == 0 and full
+    # every number either applied once or counted as dropped
+    assert record.revolutions + int(full) == next_number

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import random
+import time
 import zlib
 from pathlib import Path
 
@@ -285,7 +287,8 @@ def test_sizes_are_checked(tmp_path: Path) -> None:
 def test_metadata_is_plain_json(tmp_path: Path) -> None:
     fill(tmp_path, 3, owner="gb1")
     meta = json.loads((tmp_path / "meta.json").read_text())
-    assert meta["owner"] == "gb1" and meta["next"] == 3 and meta["format"] == 1
+    assert meta["owner"] == "gb1" and meta["next"] == 3 and meta["format"] == 2
+    assert len(meta["crc32"]) == 8  # tests/agent/test_disk_buffer_meta.py
 
 
 def test_batch_policy_syncs_each_second_while_no_batch_leaves(
@@ -296,10 +299,15 @@ def test_batch_policy_syncs_each_second_while_no_batch_leaves(
 
     clock = [1000.0]
     synced: list[int] = []
-    real_fsync = disk_buffer.os.fsync
-    monkeypatch.setattr(disk_buffer.time, "monotonic", lambda: clock[0])
+    real_fsync = os.fsync
+
+    def counting_fsync(fd: int) -> None:
+        synced.append(fd)
+        real_fsync(fd)
+
+    monkeypatch.setattr(time, "monotonic", lambda: clock[0])
     with DiskBuffer(tmp_path, max_bytes=MB, fsync=FsyncPolicy.BATCH) as log:
-        monkeypatch.setattr(disk_buffer.os, "fsync", lambda fd: synced.append(fd) or real_fsync(fd))
+        monkeypatch.setattr(os, "fsync", counting_fsync)
         log.append(b"a")
         clock[0] += disk_buffer.BATCH_SYNC_SECONDS / 2
         log.append(b"b")
