@@ -6,6 +6,10 @@ server's own ``/metrics`` endpoint, which Prometheus can scrape while the
 demo runs. Time is accelerated: by default one simulated day (50 revolutions,
 one reading of the paper's bench) passes per second, the first day is the
 learning period, and the spall of ``gearbox-02`` starts on day 6.
+
+The addresses are printed first; a default one already in use falls back to a
+free port, with a notice. On a terminal the table is redrawn in place; piped,
+the table and a summary (flagged revolutions per gearbox) come at the end.
 """
 
 from __future__ import annotations
@@ -46,15 +50,15 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument(
         "--grpc-listen",
-        default="127.0.0.1:0",
+        default="127.0.0.1:50051",
         metavar="HOST:PORT",
-        help="gRPC address (default: a free loopback port)",
+        help="gRPC address (default 127.0.0.1:50051, a free port if it is taken)",
     )
     p.add_argument(
         "--metrics-listen",
         default="127.0.0.1:9109",
         metavar="HOST:PORT",
-        help="metrics endpoint (default 127.0.0.1:9109)",
+        help="metrics endpoint (default 127.0.0.1:9109, a free port if it is taken)",
     )
     p.add_argument(
         "--state",

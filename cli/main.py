@@ -21,19 +21,34 @@ from gearwatch.cli import (
     inspect,
     plugins,
     replay,
+    rules,
     server,
     simulate,
     soak,
 )
+from gearwatch.cli.parsing import CommandParser, exit_on_broken_pipe
 
 __all__ = ["build_parser", "main"]
 
-_COMMANDS = (demo, simulate, replay, evaluate, plugins, server, agent, admin, inspect, certs, soak)
+_COMMANDS = (
+    demo,
+    simulate,
+    replay,
+    evaluate,
+    plugins,
+    server,
+    agent,
+    admin,
+    inspect,
+    certs,
+    soak,
+    rules,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``gearwatch`` parser with every subcommand registered."""
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="gearwatch",
         description="Model-based gear fault detection: C_dd from an optimal filter.",
     )
@@ -47,12 +62,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``gearwatch``; returns the exit status."""
+    """Run ``gearwatch``; returns the exit status (141 when stdout's reader went away)."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    return int(args.func(args))
+    return exit_on_broken_pipe(lambda: int(args.func(args)))
 
 
 if __name__ == "__main__":

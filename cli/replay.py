@@ -13,18 +13,23 @@ length, and the same revolution length (``--samples-per-rev`` and the learning
 length default to the baseline's); a misfit is refused naming what differs.
 
 Bad input: an unreadable file is reported on stderr with its name and the
-problem and skipped (``--stop-on-error`` stops instead); the exit status is 1
-if any file was skipped or the baseline could not be saved because a detector
-is still learning, 2 for a usage or configuration error (a damaged or unfitting
-baseline among them), 0 otherwise.
+problem and skipped (``--stop-on-error`` stops instead); a file whose framing
+reads but makes no sense (a timestamp column, a revolution resampled from far
+fewer samples) is replayed with a warning giving the numbers. The exit status
+is 1 if any file was skipped, a detector failed (its error is on stderr, and
+compare's table marks its column failed) or the baseline could not be saved
+because a detector is still learning; 2 for a usage or configuration error (a
+damaged or unfitting baseline among them); 0 otherwise.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import logging
 import sys
 from collections.abc import Iterator, Mapping
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any
@@ -40,7 +45,6 @@ from gearwatch.offline.replay_plot import PlotUnavailableError, plot_replay
 from gearwatch.server.baseline import Baseline, BaselineError
 from gearwatch.server.pipeline_config import (
     COMPARE_PIPELINE,
-    DEFAULT_PIPELINE,
     PIPELINE_KEYS,
     ConfigError,
     DetectorSpec,
@@ -49,7 +53,37 @@ from gearwatch.server.pipeline_config import (
 )
 from gearwatch.server.plugin_host import PluginError, PluginHost
 
-__all__ = ["register"]
+__all__ = ["OFFLINE_PIPELINE", "register"]
+
+OFFLINE_PIPELINE = COMPARE_PIPELINE
+"""What replay and compare run without ``--detector`` or ``--config``: the same for both.
+
+It holds every detector of the server's default pipeline with the same
+parameters (so ``--baseline-out`` fits a default server, and a replay
+computes what it would) and the comparisons the README's tables are measured
+with (the relative optimal filter, RMS, FM4): the server's default alone
+would leave those figures unreproducible by their documented command.
+"""
+
+DEFAULT_SAMPLES_PER_REV = 1200
+"""Samples a revolution without ``--samples-per-rev``, a config's framing or a baseline."""
+
+_PULSE_LOGGER = "gearwatch.server.sensor_faults.encoder_slip"
+
+
+def _default_detectors() -> str:
+    """The default detectors for ``--help``, each with its plugin and parameters if not plain."""
+    names = []
+    for spec in OFFLINE_PIPELINE.detectors:
+        params = ", ".join(f"{k}: {json.dumps(v)}" for k, v in spec.params.items())
+        plain = spec.plugin == spec.name and not params
+        names.append(spec.name if plain else f"{spec.name} ({spec.plugin} {{{params}}})")
+    return (
+        "default detectors (without --detector or --config), the same for replay and "
+        f"compare:\n  {', '.join(names)}\n"
+        f"learning: the first {OFFLINE_PIPELINE.learn_revolutions} revolutions; "
+        f"framing: {DEFAULT_SAMPLES_PER_REV} samples a revolution"
+    )
 
 
 def _add_inputs(p: argparse.ArgumentParser) -> None:
@@ -85,7 +119,9 @@ def _add_inputs(p: argparse.ArgumentParser) -> None:
         help="nominal shaft speed of a time-sampled recording (with --fs)",
     )
     p.add_argument(
-        "--channel", type=int, metavar="C", help="0-based column of a CSV or channel of a WAV/.npy"
+        "--channel",
+        metavar="C",
+        help="0-based column of a CSV or channel of a WAV/.npy, or a CSV column's header name",
     )
     p.add_argument("--variable", metavar="NAME", help="array to read from a .mat file")
     p.add_argument(
@@ -134,6 +170,7 @@ def register(subparsers: Any) -> None:
         "replay",
         help="run detectors over recordings, offline",
         description=__doc__,
+        epilog=_default_detectors(),
         formatter_class=argparse.RawTextHelpFormatter,
     )
     _add_inputs(rp)
@@ -144,6 +181,7 @@ def register(subparsers: Any) -> None:
         "compare",
         help="flagged fraction per file and detector",
         description=__doc__,
+        epilog=_default_detectors(),
         formatter_class=argparse.RawTextHelpFormatter,
     )
     _add_inputs(cp)
@@ -177,7 +215,10 @@ def _config_file(path: Path | None) -> Mapping[str, Any]:
 
 
 def _framing(
-    args: argparse.Namespace, config: Mapping[str, Any], where: str, default_spr: int = 1200
+    args: argparse.Namespace,
+    config: Mapping[str, Any],
+    where: str,
+    default_spr: int = DEFAULT_SAMPLES_PER_REV,
 ) -> Framing:
     section = config.get("framing") or {}
     if not isinstance(section, Mapping):
@@ -228,6 +269,11 @@ def _progress(quiet: bool) -> Any:
     return report
 
 
+def _warn(file: FileReport, warning: str) -> None:
+    """A framing warning, at once and also with ``--quiet``: it is about the results."""
+    print(f"gearwatch: warning: {file.file}: {warning}", file=sys.stderr, flush=True)
+
+
 @dataclass(frozen=True)
 class _Inputs:
     """What a replay or compare runs with, read from the arguments and the config file."""
@@ -244,7 +290,8 @@ def _inputs(args: argparse.Namespace, default: PipelineConfig) -> _Inputs:
     where = str(args.config) if args.config else "--config"
     config = _config_file(args.config)
     baseline = None if args.baseline is None else read_baseline(args.baseline)
-    framing = _framing(args, config, where, 1200 if baseline is None else baseline.samples_per_rev)
+    spr = DEFAULT_SAMPLES_PER_REV if baseline is None else baseline.samples_per_rev
+    framing = _framing(args, config, where, spr)
     pipeline = _pipeline(args, config, where, default)
     if (
         baseline is not None
@@ -276,6 +323,7 @@ def _rows(args: argparse.Namespace, inputs: _Inputs, summary: ReplaySummary) -> 
         baseline=inputs.baseline,
         baseline_name=str(args.baseline),
         observe=inputs.evidence,
+        warn=_warn,
     )
     _report_restored(summary)
     return rows
@@ -320,12 +368,42 @@ def _write_inspection(args: argparse.Namespace, inputs: _Inputs) -> None:
 
 
 def _finish(summary: ReplaySummary, rows: list[ReplayRow], plot: Path | None) -> int:
+    """Report failed detectors, draw the plot; 1 if a file was skipped or a detector failed."""
     for name, error in summary.detector_errors.items():
         print(f"gearwatch: detector {name} failed: {error}", file=sys.stderr)
     if plot is not None and rows:
         plot_replay(rows, plot)
         print(f"gearwatch: plot written to {plot}", file=sys.stderr)
-    return 1 if summary.failed_files else 0
+    return 1 if summary.failed_files or summary.detector_errors else 0
+
+
+class _NoPulseCheckNotice(logging.Filter):
+    """Drops the sensor screen's "missed-pulse check off" warning.
+
+    The check compares each revolution's angular lag against the healthy
+    average, which is meaningful for encoder-sampled revolutions only. A
+    time-sampled recording is cut at the nominal speed, with no encoder, so
+    the check always finds the lag too noisy and turns itself off: true, but
+    nothing for the user to do, and said on every such replay.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "missed-pulse check off" not in str(record.msg)
+
+
+@contextmanager
+def _time_sampled_quiet(framing: Framing) -> Iterator[None]:
+    """Around a replay: no missed-pulse notice when revolutions are cut by time."""
+    if framing.angular:
+        yield
+        return
+    logger = logging.getLogger(_PULSE_LOGGER)
+    notice = _NoPulseCheckNotice()
+    logger.addFilter(notice)
+    try:
+        yield
+    finally:
+        logger.removeFilter(notice)
 
 
 def _guarded(run: Any, args: argparse.Namespace) -> int:
@@ -359,9 +437,9 @@ def _replay(args: argparse.Namespace) -> int:
                 kept.append(row)
             yield row
 
-    inputs = _inputs(args, DEFAULT_PIPELINE)
+    inputs = _inputs(args, OFFLINE_PIPELINE)
     rows = _rows(args, inputs, summary)  # a baseline that does not fit stops here, --out untouched
-    with ExitStack() as stack:
+    with ExitStack() as stack, _time_sampled_quiet(inputs.framing):
         out = _open_out(stack, args.out)
         write_rows(keep(rows), out, fmt)
     _save_baseline(args, inputs, summary)
@@ -371,9 +449,16 @@ def _replay(args: argparse.Namespace) -> int:
 
 def _compare(args: argparse.Namespace) -> int:
     summary = ReplaySummary()
-    inputs = _inputs(args, COMPARE_PIPELINE)
-    rows = list(_rows(args, inputs, summary))
-    table = format_table(compare_rows(rows, alarm_fraction=args.alarm_fraction))
+    inputs = _inputs(args, OFFLINE_PIPELINE)
+    with _time_sampled_quiet(inputs.framing):
+        rows = list(_rows(args, inputs, summary))
+    comparison = compare_rows(
+        rows,
+        alarm_fraction=args.alarm_fraction,
+        detectors=[d.name for d in inputs.pipeline.detectors],
+        failed=summary.detector_errors,
+    )
+    table = format_table(comparison)
     print(table)
     if args.out is not None:
         with ExitStack() as stack:

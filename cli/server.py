@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from gearwatch.cli.parsing import CommandParser
 from gearwatch.server.app import ServerApp, serve_until_signalled
 from gearwatch.server.config import load_server_config
 from gearwatch.server.pipeline_config import ConfigError
@@ -71,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``gearwatch-server``."""
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="gearwatch-server",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,

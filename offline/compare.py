@@ -3,12 +3,13 @@
 This is the measured version of the paper's Table 2. A detector *alarms* on a
 file when at least ``alarm_fraction`` of that file's monitored revolutions are
 flagged (default one half: one stray revolution is not an alarm); the first
-such file is the detector's first alarm.
+such file is the detector's first alarm. A detector that failed keeps its
+column, marked failed, so a missing result never reads as a quiet one.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 from gearwatch.offline.replay import ReplayRow
@@ -39,6 +40,8 @@ class Comparison:
     detectors: list[str] = field(default_factory=list)
     cells: dict[tuple[str, str], FileCell] = field(default_factory=dict)
     alarm_fraction: float = 0.5
+    failed: dict[str, str] = field(default_factory=dict)
+    """Detectors that raised, with their error: their cells say so instead of a fraction."""
 
     def cell(self, file: str, detector: str) -> FileCell:
         """The counts of ``file`` × ``detector`` (zero counts if never seen)."""
@@ -53,11 +56,27 @@ class Comparison:
         return None
 
 
-def compare_rows(rows: Iterable[ReplayRow], *, alarm_fraction: float = 0.5) -> Comparison:
-    """Count rows into a `Comparison`."""
+def compare_rows(
+    rows: Iterable[ReplayRow],
+    *,
+    alarm_fraction: float = 0.5,
+    detectors: Sequence[str] = (),
+    failed: Mapping[str, str] | None = None,
+) -> Comparison:
+    """Count rows into a `Comparison`.
+
+    ``detectors`` are the columns in order (a detector with no rows keeps its
+    column); detectors seen only in ``rows`` follow. ``failed`` names the
+    detectors that raised, with their error.
+    """
     if not 0.0 < alarm_fraction <= 1.0:
         raise ValueError(f"alarm_fraction must be in (0, 1], got {alarm_fraction}")
-    table = Comparison(alarm_fraction=alarm_fraction)
+    table = Comparison(
+        detectors=list(detectors), alarm_fraction=alarm_fraction, failed=dict(failed or {})
+    )
+    for name in table.failed:
+        if name not in table.detectors:
+            table.detectors.append(name)
     for row in rows:
         if row.file not in table.files:
             table.files.append(row.file)
@@ -72,8 +91,10 @@ def compare_rows(rows: Iterable[ReplayRow], *, alarm_fraction: float = 0.5) -> C
     return table
 
 
-def _cell_text(cell: FileCell) -> str:
+def _cell_text(cell: FileCell, failed: bool) -> str:
     fraction = cell.fraction
+    if failed and not cell.monitored:
+        return "**failed**"
     if fraction is None:
         return "learning" if cell.learning else "—"
     text = f"{100 * fraction:.0f} %"
@@ -82,13 +103,17 @@ def _cell_text(cell: FileCell) -> str:
 
 def format_table(table: Comparison, *, name: str = "file") -> str:
     """A markdown table: one row per file, one column per detector, then first alarms."""
-    header = f"| {name} | " + " | ".join(table.detectors) + " |"
+    titles = (f"{d} (failed)" if d in table.failed else d for d in table.detectors)
+    header = f"| {name} | " + " | ".join(titles) + " |"
     rule = "|---|" + "---:|" * len(table.detectors)
     lines = [header, rule]
     for file in table.files:
-        cells = (_cell_text(table.cell(file, d)) for d in table.detectors)
+        cells = (_cell_text(table.cell(file, d), d in table.failed) for d in table.detectors)
         lines.append(f"| {file} | " + " | ".join(cells) + " |")
-    alarms = (table.first_alarm(d) or "never" for d in table.detectors)
+    alarms = (
+        table.first_alarm(d) or ("**failed**" if d in table.failed else "never")
+        for d in table.detectors
+    )
     lines.append(
         f"| **first alarm** (≥ {100 * table.alarm_fraction:.0f} % flagged) | "
         + " | ".join(alarms)

@@ -8,6 +8,11 @@ period. Rows come out per revolution and detector, in revolution order.
 A file that cannot be read is reported with its name and problem and skipped
 (or, with ``stop_on_error``, ends the replay); everything already computed is
 kept. A file shorter than one revolution contributes nothing and is counted.
+A file that reads but whose framing makes no sense (a column that only ever
+grows, as a timestamp does; a revolution resampled from far fewer samples
+than it is given) is replayed with a warning in its report naming the
+numbers: the results are computed, but probably not on what was meant.
+``channel`` may name a column of a text table with a header row.
 
 Started from a baseline (`gearwatch.server.baseline`), the pipeline learns
 nothing: every revolution is scored against the baseline's S_d, and the life
@@ -18,6 +23,7 @@ is the pipeline as the replay left it, which ``--baseline-out`` saves.
 
 from __future__ import annotations
 
+import gzip
 import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -34,12 +40,16 @@ from gearwatch.server.pipeline_config import PipelineConfig
 from gearwatch.server.plugin_host import PluginHost
 
 __all__ = [
+    "MAX_UPSAMPLING",
     "OBSERVED_BLOCK",
     "FileReport",
     "Observer",
     "ReplayError",
     "ReplayRow",
     "ReplaySummary",
+    "Warn",
+    "column_index",
+    "framing_warnings",
     "replay",
 ]
 
@@ -49,6 +59,19 @@ Observer = Callable[[AssetPipeline, list[Scored]], None]
 
 OBSERVED_BLOCK = 16
 """Revolutions per pipeline call when a replay is observed (one agent message's worth)."""
+
+
+MAX_UPSAMPLING = 4.0
+"""Resampling a time-sampled revolution up by more than this is warned about.
+
+A revolution resampled from 85 recorded samples to 1,200 holds no more
+information than the 85 (the band-limited resampler invents nothing above the
+recording's Nyquist frequency) and shifts every detector's statistics; it is
+usually a wrong ``--fs`` or ``--rpm``. Moderate factors are normal (CWRU's
+12 kHz at 1,797 rpm is 400 samples a revolution, 3× to 1,200).
+"""
+
+_TEXT_SUFFIXES = (".csv", ".txt", ".csv.gz")
 
 
 class ReplayError(RuntimeError):
@@ -82,6 +105,8 @@ class FileReport:
     error: str | None = None
     sensor_faults: int = 0
     """Revolutions kept from the detectors for a sensor fault (they have no rows)."""
+    warnings: list[str] = field(default_factory=list)
+    """Framing that reads but makes no sense (`framing_warnings`), with the numbers."""
 
 
 @dataclass
@@ -109,6 +134,9 @@ class ReplaySummary:
 
 Progress = Callable[[int, int, FileReport], None]
 """Called after each file with (1-based index, number of files, its report)."""
+
+Warn = Callable[[FileReport, str], None]
+"""Called with a file's report and a framing warning, before any of the file's rows."""
 
 
 @dataclass(frozen=True)
@@ -164,13 +192,14 @@ def replay(
     pipeline: PipelineConfig,
     host: PluginHost,
     summary: ReplaySummary,
-    channel: int | None = None,
+    channel: int | str | None = None,
     variable: str | None = None,
     stop_on_error: bool = False,
     progress: Progress | None = None,
     baseline: Baseline | None = None,
     baseline_name: str = "the baseline",
     observe: Observer | None = None,
+    warn: Warn | None = None,
 ) -> Iterator[ReplayRow]:
     """Replay ``files`` in order; the rows come as they are scored, ``summary`` is filled.
 
@@ -182,6 +211,8 @@ def replay(
     in blocks of `OBSERVED_BLOCK` revolutions, as an agent sends them, so the
     evidence follows the recording instead of showing each file's end (the
     detectors' results do not depend on how the revolutions are cut).
+    ``warn``, if given, hears each file's framing warnings (`framing_warnings`)
+    before its rows, so a reader that stops early has still been told.
 
     Raises
     ------
@@ -215,6 +246,7 @@ def replay(
         stop_on_error=stop_on_error,
         progress=progress,
         observe=observe,
+        warn=warn,
     )
 
 
@@ -224,11 +256,12 @@ def _replayed(
     *,
     framing: Framing,
     summary: ReplaySummary,
-    channel: int | None,
+    channel: int | str | None,
     variable: str | None,
     stop_on_error: bool,
     progress: Progress | None,
     observe: Observer | None = None,
+    warn: Warn | None = None,
 ) -> Iterator[ReplayRow]:
     """The rows of `replay`, file by file, from ``asset`` as it is (new or restored)."""
     pipeline = asset.config
@@ -238,7 +271,8 @@ def _replayed(
         report = FileReport(file=str(path))
         summary.files.append(report)
         try:
-            recording = load_recording(path, channel=channel, variable=variable)
+            column = column_index(path, channel)
+            recording = load_recording(path, channel=column, variable=variable)
             revolutions = frame_recording(recording, framing)
         except (RecordingError, ValueError) as exc:
             report.error = str(exc) if isinstance(exc, RecordingError) else f"{path}: {exc}"
@@ -248,6 +282,10 @@ def _replayed(
                 raise ReplayError(report.error) from exc
             continue
         report.revolutions = int(revolutions.block.shape[0])
+        report.warnings = framing_warnings(recording.samples, recording.fs, framing, column)
+        if warn is not None:
+            for warning in report.warnings:
+                warn(report, warning)
         report.dropped_samples = revolutions.dropped_samples
         if report.revolutions:
             maker.add_file(asset.revolutions, report.file)
@@ -288,3 +326,81 @@ def _count_faults(asset: AssetPipeline, report: FileReport, summary: ReplaySumma
 def finite_or_none(value: float) -> float | None:
     """NaN and Inf as ``None`` (JSON null, an empty CSV cell)."""
     return value if math.isfinite(value) else None
+
+
+def column_index(path: Path, channel: int | str | None) -> int | None:
+    """``channel`` as a 0-based column: an index as given, a name looked up in the header row.
+
+    A name is matched exactly, then ignoring case and surrounding quotes;
+    digits are an index (``"1"`` is column 1).
+
+    Raises
+    ------
+    gearwatch.agent.recordings.RecordingError
+        If the name is not a column of the file's header, or the file is not
+        a text table with a header row.
+    """
+    if channel is None or isinstance(channel, int):
+        return channel
+    if channel.strip().isdigit():
+        return int(channel)
+    if not path.name.lower().endswith(_TEXT_SUFFIXES):
+        raise RecordingError(
+            path,
+            f"--channel {channel!r} names a column, which only a CSV or text table "
+            "with a header row has: give a 0-based channel number",
+        )
+    header = _header_cells(path)
+    exact = [i for i, cell in enumerate(header) if cell == channel]
+    loose = [i for i, cell in enumerate(header) if cell.lower() == channel.strip().lower()]
+    if exact or loose:
+        return (exact or loose)[0]
+    listing = ", ".join(f"{i}: {c!r}" for i, c in enumerate(header)) or "no header row"
+    raise RecordingError(path, f"no column named {channel!r} (columns: {listing})")
+
+
+def _header_cells(path: Path) -> list[str]:
+    """The cells of the first non-blank line, split as the agent's reader splits them."""
+    try:
+        opener = gzip.open if path.name.lower().endswith(".gz") else open
+        with opener(path, "rt", encoding="utf-8-sig", errors="replace") as text:
+            line = next((line for line in text if line.strip()), "")
+    except (OSError, EOFError) as exc:
+        raise RecordingError(path, f"cannot read the header row: {exc}") from exc
+    delimiter = next((d for d in (";", "\t", ",") if d in line), None)
+    return [cell.strip().strip("\"'") for cell in line.strip().split(delimiter)]
+
+
+def framing_warnings(
+    samples: np.ndarray, fs: float | None, framing: Framing, channel: int | None
+) -> list[str]:
+    """What makes a recording's framing doubtful, each with the numbers that show it.
+
+    Two mistakes read without error and give results about nothing: a column
+    that holds a timestamp or an index (its values only ever grow, or only
+    fall), and a time-sampled recording resampled to many times the samples a
+    revolution really has (`MAX_UPSAMPLING`; usually a wrong ``--fs`` or
+    ``--rpm``).
+    """
+    out: list[str] = []
+    column = "the signal" if channel is None else f"column {channel}"
+    if samples.size > 2:
+        steps = np.diff(samples)
+        if bool(np.all(steps > 0) or np.all(steps < 0)):
+            out.append(
+                f"{column} only ever {'grows' if steps[0] > 0 else 'falls'}, from "
+                f"{samples[0]:.6g} to {samples[-1]:.6g} over {samples.size:,} samples: a "
+                "timestamp or an index, not vibration; choose the signal with --channel"
+            )
+    rate = framing.fs if framing.fs is not None else fs
+    if not framing.angular and rate is not None and framing.rpm is not None:
+        recorded = rate * 60.0 / framing.rpm
+        if framing.samples_per_rev > MAX_UPSAMPLING * recorded:
+            out.append(
+                f"{rate:,.6g} Hz at {framing.rpm:,.6g} rpm is {recorded:,.1f} samples a "
+                f"revolution, resampled to {framing.samples_per_rev:,} "
+                f"({framing.samples_per_rev / recorded:,.1f}× up: nothing is gained above the "
+                "recording's band); check --fs and --rpm, or give a --samples-per-rev near "
+                f"{recorded:,.0f}"
+            )
+    return out

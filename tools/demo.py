@@ -6,12 +6,22 @@ server's own ``/metrics`` endpoint, which Prometheus can scrape while the
 demo runs. Time is accelerated: by default one simulated day (50 revolutions,
 one reading of the paper's bench) passes per second, the first day is the
 learning period, and the spall of ``gearbox-02`` starts on day 6.
+
+The documented addresses (gRPC 127.0.0.1:50051, metrics 127.0.0.1:9109) are
+the defaults, so ``gearwatch status`` and ``relearn`` find the demo without
+flags and the example Prometheus scrapes it; an address already taken falls
+back to a free port with a notice saying which, and how to reach it. On a
+terminal the table is redrawn in place every second; piped, the demo prints
+only its addresses and, at the end, the table and a summary (each gearbox's
+flagged revolutions per paging detector), so a log holds a dozen lines, not
+one table a second.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import socket
 import sys
 import threading
 import time
@@ -28,9 +38,23 @@ from gearwatch.agent.transport import StreamClient, TransportError
 from gearwatch.server.app import ServerApp
 from gearwatch.server.config import load_server_config
 
-__all__ = ["ASSETS", "DemoAsset", "format_table", "run_demo", "scrape"]
+__all__ = [
+    "ASSETS",
+    "PAGING_DETECTORS",
+    "DemoAsset",
+    "available",
+    "format_summary",
+    "format_table",
+    "run_demo",
+    "scrape",
+]
 
 REVOLUTIONS_PER_DAY = 50
+LEARN_REVOLUTIONS = 50
+"""The default pipeline's learning period: the first simulated day."""
+
+PAGING_DETECTORS = ("optimal_filter", "gear_health")
+"""The detectors the shipped GearToothFault alert pages on, which the summary counts."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +71,24 @@ ASSETS = (
     DemoAsset("gearbox-02", 6.0, 12),
     DemoAsset("gearbox-03", None, 13),
 )
+
+
+def available(address: str) -> tuple[str, str | None]:
+    """``address``, or the same host on a free port (port 0) with a notice if it is taken.
+
+    Probed with a plain bind (no ``SO_REUSEPORT``), so a port another
+    server holds, even one that would let gRPC share it, counts as taken.
+    """
+    host, _, port = address.rpartition(":")
+    if port == "0":
+        return address, None
+    family = socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind((host.strip("[]"), int(port)))
+        except OSError as exc:
+            return f"{host}:0", f"{address} is in use ({exc.strerror or exc}): taking a free port"
+    return address, None
 
 
 def _agent(asset: DemoAsset, target: str, rate: float) -> tuple[StreamClient, SimulatorSource]:
@@ -123,6 +165,42 @@ def format_table(samples: Mapping[str, Mapping[Any, float]], assets: list[str]) 
     return "\n".join(lines)
 
 
+def format_summary(
+    samples: Mapping[str, Mapping[Any, float]], assets: tuple[DemoAsset, ...] = ASSETS
+) -> str:
+    """What the demo showed, per gearbox: days, and flagged revolutions per paging detector.
+
+    Counts come from ``gearwatch_revolutions_flagged_total`` (every
+    monitored revolution with C_dd = 1), so a healthy gearbox's stray
+    revolutions are counted, not hidden behind a table that shows the last one.
+    """
+    lines = []
+    for a in assets:
+        revs = _value(samples, "gearwatch_revolutions_total", asset=a.asset)
+        revs = 0.0 if math.isnan(revs) else revs
+        monitored = max(0, int(revs) - LEARN_REVOLUTIONS)
+        what = "healthy" if a.spall_day is None else f"spall from day {a.spall_day:g}"
+        counts = []
+        for detector in PAGING_DETECTORS:
+            flagged = _value(
+                samples, "gearwatch_revolutions_flagged_total", asset=a.asset, detector=detector
+            )
+            shown = "-" if math.isnan(flagged) else f"{flagged:.0f}"
+            counts.append(f"{detector} {shown}")
+        lines.append(
+            f"{a.asset} ({what}): {revs / REVOLUTIONS_PER_DAY:.1f} simulated days, "
+            f"{monitored} revolutions monitored, flagged: {', '.join(counts)}"
+        )
+    return "\n".join(lines)
+
+
+def _listen(address: str, what: str, out: Any) -> str:
+    chosen, notice = available(address)
+    if notice is not None:
+        print(f"gearwatch demo: {what}: {notice}", file=out, flush=True)
+    return chosen
+
+
 def run_demo(
     *,
     duration: float | None,
@@ -133,12 +211,20 @@ def run_demo(
     out: Any = sys.stdout,
 ) -> int:
     """Run the demo; returns 0, or 1 if an agent failed."""
+    grpc_address = _listen(grpc_listen, "gRPC", out)
+    metrics_address = _listen(metrics_listen, "metrics", out)
     config = load_server_config(
-        None, {"grpc_listen": grpc_listen, "metrics_listen": metrics_listen, "state": state}
+        None, {"grpc_listen": grpc_address, "metrics_listen": metrics_address, "state": state}
     )
     app = ServerApp(config).start()
     url = f"http://127.0.0.1:{app.metrics_port}/metrics"
-    print(f"gearwatch demo: metrics at {url}, state {state}; Ctrl-C to stop", file=out, flush=True)
+    grpc = f"127.0.0.1:{app.grpc_port}"
+    hint = "" if grpc == "127.0.0.1:50051" else f" (gearwatch status --server {grpc})"
+    print(
+        f"gearwatch demo: gRPC at {grpc}{hint}, metrics at {url}, state {state}; Ctrl-C to stop",
+        file=out,
+        flush=True,
+    )
     rate = REVOLUTIONS_PER_DAY * days_per_second
     agents = [_agent(a, f"127.0.0.1:{app.grpc_port}", rate) for a in ASSETS]
     failures: list[str] = []
@@ -153,25 +239,38 @@ def run_demo(
     for t in threads:
         t.start()
     deadline = math.inf if duration is None else time.monotonic() + duration
+    live = bool(getattr(out, "isatty", lambda: False)())
     try:
         while (left := deadline - time.monotonic()) > 0:
             time.sleep(min(1.0, left))
-            _show(url, out)
+            if live:
+                _redraw(url, out)
     except KeyboardInterrupt:
-        _show(url, out)
+        pass
     finally:
-        for client, _ in agents:
-            client.abort()
-        for t in threads:
-            t.join(timeout=5)
-        app.stop(grace=2.0)
+        try:
+            _finish(url, out, live)
+        finally:
+            for client, _ in agents:
+                client.abort()
+            for t in threads:
+                t.join(timeout=5)
+            app.stop(grace=2.0)
     for failure in failures:
         print(f"gearwatch demo: agent failed: {failure}", file=sys.stderr)
     return 1 if failures else 0
 
 
-def _show(url: str, out: Any) -> None:
+def _redraw(url: str, out: Any) -> None:
+    """The table over the previous one: cursor home, clear to the end (ANSI)."""
     table = format_table(scrape(url), [a.asset for a in ASSETS])
-    if getattr(out, "isatty", lambda: False)():
-        out.write("\x1b[H\x1b[J")
+    out.write("\x1b[H\x1b[J")
     print(f"{time.strftime('%H:%M:%S')}\n{table}\n", file=out, flush=True)
+
+
+def _finish(url: str, out: Any, live: bool) -> None:
+    """The last table (unless it is on screen already) and the summary."""
+    samples = scrape(url)
+    if not live:
+        print(format_table(samples, [a.asset for a in ASSETS]), file=out)
+    print(f"summary:\n{format_summary(samples)}", file=out, flush=True)

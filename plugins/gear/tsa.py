@@ -14,13 +14,47 @@ count of revolutions seen.
 
 from __future__ import annotations
 
+import base64
+import binascii
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["SynchronousAverager"]
+__all__ = ["SynchronousAverager", "pack_array", "unpack_array"]
+
+
+def pack_array(array: NDArray[np.float64]) -> dict[str, Any]:
+    """``{"dtype", "shape", "data"}``, base64 little-endian, float32 when that is exact.
+
+    Examples
+    --------
+    >>> pack_array(np.array([0.5, 2.0]))["dtype"], pack_array(np.array([0.1]))["dtype"]
+    ('<f4', '<f8')
+    >>> unpack_array(pack_array(np.array([[0.1, 3.0]]))).tolist()
+    [[0.1, 3.0]]
+    """
+    narrow = array.astype("<f4")
+    dtype = "<f4" if np.array_equal(narrow.astype(np.float64), array) else "<f8"
+    raw = (narrow if dtype == "<f4" else array.astype("<f8")).tobytes()
+    return {"dtype": dtype, "shape": list(array.shape), "data": base64.b64encode(raw).decode()}
+
+
+def unpack_array(packed: Any) -> NDArray[np.float64]:
+    """`pack_array` output (or a plain nested list, as older states hold) as float64.
+
+    Raises `ValueError` if it is malformed.
+    """
+    if not isinstance(packed, Mapping):
+        return np.asarray(packed, dtype=np.float64)
+    try:
+        dtype = {"<f4": "<f4", "<f8": "<f8"}[packed["dtype"]]
+        shape = tuple(int(n) for n in packed["shape"])
+        data = base64.b64decode(packed["data"], validate=True)
+        return np.frombuffer(data, dtype=dtype).reshape(shape).astype(np.float64)
+    except (KeyError, TypeError, ValueError, binascii.Error) as exc:
+        raise ValueError(f"packed array is malformed: {exc}") from None
 
 
 class SynchronousAverager:
@@ -155,17 +189,21 @@ class SynchronousAverager:
         return n
 
     def state_dict(self) -> dict[str, Any]:
-        """The state as plain JSON-able Python: ints and lists of floats.
+        """The state as plain JSON-able Python: ints and packed arrays.
 
-        ``ring`` is ``window × samples_per_rev`` floats. ``sum`` is saved rather
-        than recomputed so a restored averager continues bit for bit.
+        ``ring`` is ``window × samples_per_rev`` floats: packed (`pack_array`)
+        rather than a list of decimals, because it changes with every
+        revolution and a server persists it with every batch (as float32 when
+        that is exact, as it is for revolutions from the wire). ``sum`` is
+        saved rather than recomputed so a restored averager continues bit for
+        bit.
         """
         return {
             "window": self.window,
             "samples_per_rev": self.samples_per_rev,
             "seen": self._seen,
-            "ring": self._ring.tolist(),
-            "sum": self._sum.tolist(),
+            "ring": pack_array(self._ring),
+            "sum": pack_array(self._sum),
         }
 
     @classmethod
@@ -180,8 +218,8 @@ class SynchronousAverager:
         try:
             averager = cls(window=state["window"], samples_per_rev=state["samples_per_rev"])
             seen = state["seen"]
-            ring = np.asarray(state["ring"], dtype=np.float64)
-            total = np.asarray(state["sum"], dtype=np.float64)
+            ring = unpack_array(state["ring"])
+            total = unpack_array(state["sum"])
         except KeyError as missing:
             raise ValueError(f"averager state lacks key {missing}") from None
         if isinstance(seen, bool) or not isinstance(seen, int) or seen < 0:

@@ -61,6 +61,7 @@ from gearwatch.plugins.gear import (
     rms,
     sideband_level_factor,
 )
+from gearwatch.plugins.gear.tsa import unpack_array
 
 __all__ = [
     "INDICATORS",
@@ -354,7 +355,7 @@ def _current_tsa(state: Mapping[str, Any]) -> NDArray[np.float64]:
     row its last update returned.
     """
     count = min(int(state["seen"]), int(state["window"]))
-    return np.asarray(state["sum"], dtype=np.float64) * (1.0 / count)
+    return unpack_array(state["sum"]) * (1.0 / count)
 
 
 def _orders_up_to(orders: NDArray[np.integer[Any]], top: int) -> list[int]:

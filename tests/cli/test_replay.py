@@ -24,8 +24,15 @@ def good(tmp_path: Path) -> list[Path]:
     return paths
 
 
+LEARN = 25
+"""Learning revolutions of these tests: the least every default detector can learn on."""
+
+DEFAULTS = 7
+"""Default detectors of replay and compare (`gearwatch.cli.replay.OFFLINE_PIPELINE`)."""
+
+
 def _replay(capsys: pytest.CaptureFixture[str], *args: object) -> tuple[int, str, str]:
-    code = main(["replay", "--quiet", "--learn-revolutions", "20", *map(str, args)])
+    code = main(["replay", "--quiet", "--learn-revolutions", str(LEARN), *map(str, args)])
     out, err = capsys.readouterr()
     return code, out, err
 
@@ -36,11 +43,11 @@ def test_jsonl_rows_carry_the_required_fields(
     code, out, _ = _replay(capsys, *good)
     assert code == 0
     rows = [json.loads(line) for line in out.splitlines()]
-    assert len(rows) == 60 * 3
+    assert len(rows) == 60 * DEFAULTS
     first = rows[0]
     assert {"file", "revolution", "detector", "phase", "score", "threshold", "cdd"} <= set(first)
     of = [r for r in rows if r["detector"] == "optimal_filter"]
-    assert [r["phase"] for r in of].count("learning") == 20
+    assert [r["phase"] for r in of].count("learning") == LEARN
     assert all("residual_variance" in r for r in of)
     assert [r["revolution"] for r in of if r["file"] == str(good[1])] == list(range(30))
     cep = [r for r in rows if r["detector"] == "cepstrum"]
@@ -92,7 +99,7 @@ def test_unreadable_file_is_named_skipped_and_the_rest_replayed(
     code, out, err = _replay(capsys, good[0], bad, good[1])
     assert code == 1
     assert f"skipped {bad}:" in err
-    assert len(out.splitlines()) == 60 * 3  # both good files were replayed
+    assert len(out.splitlines()) == 60 * DEFAULTS  # both good files were replayed
 
 
 def test_stop_on_error_stops_at_the_bad_file(
@@ -102,7 +109,7 @@ def test_stop_on_error_stops_at_the_bad_file(
     code, out, err = _replay(capsys, good[0], bad, good[1], "--stop-on-error")
     assert code == 1
     assert str(bad) in err and "NaN" in err
-    assert len(out.splitlines()) == 30 * 3  # only the first file
+    assert len(out.splitlines()) == 30 * DEFAULTS  # only the first file
 
 
 def test_file_shorter_than_a_revolution_is_counted_not_fatal(
@@ -110,7 +117,7 @@ def test_file_shorter_than_a_revolution_is_counted_not_fatal(
 ) -> None:
     short = _bad_files(tmp_path)["short"]
     code, _, err = (
-        main(["replay", "--learn-revolutions", "20", str(good[0]), str(short), str(good[1])]),
+        main(["replay", "--learn-revolutions", str(LEARN), str(good[0]), str(short), str(good[1])]),
         *capsys.readouterr(),
     )
     assert code == 0
@@ -192,9 +199,9 @@ def learned(good: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 def test_a_saved_baseline_scores_the_next_day_as_one_replay_of_both(
     good: list[Path], learned: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    code, out, _ = _replay(capsys, *TWO, *good)
+    code = main(["replay", "--quiet", "--learn-revolutions", "20", *TWO, *map(str, good)])
     assert code == 0
-    both = [json.loads(line) for line in out.splitlines()]
+    both = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     # no --learn-revolutions, no --samples-per-rev: both come from the baseline
     code = main(["replay", "--quiet", *TWO, str(good[1]), "--baseline", str(learned)])
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]

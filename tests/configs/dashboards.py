@@ -42,6 +42,7 @@ __all__ = [
     "PROMTOOL_TESTS_DIR",
     "REPO",
     "RULES_FILE",
+    "SCOPE_VARIABLES",
     "PanelQuery",
     "iter_panels",
     "known_series",
@@ -75,6 +76,9 @@ _GAUGES = (
     "gearwatch_residual_variance",
     "gearwatch_threshold",
     "gearwatch_learning_progress_ratio",
+    "gearwatch_severity_ratio",
+    "gearwatch_operating_bin_active",
+    "gearwatch_operating_bin_learning_progress_ratio",
     "gearwatch_last_revolution_timestamp_seconds",
     "gearwatch_assets",
     "gearwatch_connected_agents",
@@ -87,6 +91,7 @@ _COUNTERS = (
     "gearwatch_detector_errors_total",
     "gearwatch_frames_dropped_total",
     "gearwatch_sensor_faults_total",
+    "gearwatch_operating_bin_revolutions_total",
 )
 _HISTOGRAMS = ("gearwatch_processing_latency_seconds",)
 
@@ -187,6 +192,9 @@ def iter_panels(dashboard: dict[str, Any]) -> Iterator[dict[str, Any]]:
 # for a one-hour view at a 15 s scrape interval.
 _BUILTINS = {"__rate_interval": "1m", "__interval": "15s", "__range": "1h"}
 
+SCOPE_VARIABLES = ("site", "plant", "instance")
+"""The selector variables of both dashboards; "All" is the regex ``.*`` (an absent label too)."""
+
 
 def _literal(value: str) -> Callable[[re.Match[str]], str]:
     return lambda _match: value
@@ -220,8 +228,8 @@ class PanelQuery:
 def panel_queries(
     asset: str = "gearbox-01", directory: Path = DASHBOARDS_DIR
 ) -> Iterator[PanelQuery]:
-    """Every panel target of every dashboard, with ``$asset`` set to ``asset``."""
-    variables = {**_BUILTINS, "asset": asset}
+    """Every panel target of every dashboard, with ``$asset`` set to ``asset``, the scope "All"."""
+    variables = {**_BUILTINS, **dict.fromkeys(SCOPE_VARIABLES, ".*"), "asset": asset}
     for dashboard in load_dashboards(directory).values():
         for panel in iter_panels(dashboard):
             for target in panel.get("targets", []):

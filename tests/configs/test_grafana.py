@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,7 @@ from tests.configs.dashboards import (
     DASHBOARDS_DIR,
     DATASOURCE_UID,
     GRAFANA_DIR,
+    SCOPE_VARIABLES,
     iter_panels,
     known_series,
     load_dashboards,
@@ -58,7 +60,7 @@ def test_every_panel_queries_the_fixed_datasource(
     ids = [panel["id"] for panel in panels]
     assert len(ids) == len(set(ids)), f"{name}: panel ids repeat"
     for panel in panels:
-        if panel["type"] == "row":
+        if panel["type"] in ("row", "text"):
             continue
         where = f"{name} / {panel.get('title')!r}"
         assert panel.get("title"), where
@@ -100,9 +102,77 @@ def test_asset_dashboard_has_the_asset_variable(dashboards: dict[str, dict[str, 
     (variable,) = (v for v in dashboards[ASSET]["templating"]["list"] if v["name"] == "asset")
     assert variable["type"] == "query"
     assert variable["datasource"]["uid"] == DATASOURCE_UID
-    assert variable["definition"] == "label_values(gearwatch_revolutions_total, asset)"
-    assert variable["query"]["query"] == "label_values(gearwatch_revolutions_total, asset)"
+    query = f"label_values(gearwatch_revolutions_total{{{SCOPE}}}, asset)"
+    assert variable["definition"] == query
+    assert variable["query"]["query"] == query
     assert not variable["multi"] and not variable["includeAll"]
+
+
+SCOPE = 'site=~"$site", plant=~"$plant", instance=~"$instance"'
+
+
+@pytest.mark.parametrize("name", sorted(UIDS))
+def test_site_plant_and_instance_select_every_panel(
+    dashboards: dict[str, dict[str, Any]], name: str
+) -> None:
+    """Site and plant come from the scrape config's target labels (and so does instance)."""
+    variables = {v["name"]: v for v in dashboards[name]["templating"]["list"]}
+    for label in SCOPE_VARIABLES:
+        variable = variables[label]
+        assert variable["type"] == "query" and variable["datasource"]["uid"] == DATASOURCE_UID
+        assert variable["multi"] and variable["includeAll"] and variable["allValue"] == ".*"
+        assert variable["query"]["query"].startswith('label_values(up{job="gearwatch"')
+        assert variable["query"]["query"].endswith(f", {label})")
+    names = [v["name"] for v in dashboards[name]["templating"]["list"]]
+    assert names[:3] == list(SCOPE_VARIABLES)  # chained: site, then plant, then server
+    for panel in iter_panels(dashboards[name]):
+        for target in panel.get("targets", []):
+            expr = target["expr"]
+            selectors = len(re.findall(r"(?<![\w:])[a-zA-Z_:][\w:]*\{", expr))
+            assert selectors and expr.count(SCOPE) == selectors, f"{panel['title']!r}: {expr}"
+
+
+def _panel_exprs(dashboard: dict[str, Any]) -> dict[str, str]:
+    return {
+        p["title"]: " ".join(t["expr"] for t in p.get("targets", []))
+        for p in iter_panels(dashboard)
+    }
+
+
+@pytest.mark.parametrize("name", sorted(UIDS))
+def test_sensor_faults_dropped_frames_and_severity_have_panels(
+    dashboards: dict[str, dict[str, Any]], name: str
+) -> None:
+    exprs = _panel_exprs(dashboards[name])
+    wanted = {
+        "Sensor faults": "asset_kind:gearwatch_sensor_faults:rate5m",
+        "Dropped frames": "gearwatch_frames_dropped_total",
+        "Severity": "gearwatch_severity_ratio",
+    }
+    for title, series in wanted.items():
+        found = [t for t, e in exprs.items() if t.startswith(title) and series in e]
+        assert found, f"{name}: no {title!r} panel on {series}"
+    # counters that have not happened yet still draw a 0 line (the revolutions' rate times 0)
+    for title in ("Sensor faults", "Dropped frames"):
+        assert "0 * sum" in exprs[title], exprs[title]
+
+
+def test_severity_panels_mark_the_warning_and_the_alarm(
+    dashboards: dict[str, dict[str, Any]],
+) -> None:
+    for name in UIDS:
+        (panel,) = (p for p in iter_panels(dashboards[name]) if p["title"].startswith("Severity"))
+        steps = panel["fieldConfig"]["defaults"]["thresholds"]["steps"]
+        assert [s["value"] for s in steps] == [None, 0.75, 1]
+
+
+def test_the_fleet_keeps_a_marked_place_for_refused_streams(
+    dashboards: dict[str, dict[str, Any]],
+) -> None:
+    """Refused streams need a server metric (issue #15, item 1): a text panel says so meanwhile."""
+    (panel,) = (p for p in iter_panels(dashboards[FLEET]) if "Refused streams" in p["title"])
+    assert panel["type"] == "text"
+    assert "needs a server metric" in panel["options"]["content"]
 
 
 def test_every_asset_panel_selects_the_asset(dashboards: dict[str, dict[str, Any]]) -> None:
@@ -123,7 +193,7 @@ def test_asset_dashboard_shows_the_papers_quantities(dashboards: dict[str, dict[
 
 
 def test_fleet_dashboard_covers_the_fleet_view(dashboards: dict[str, dict[str, Any]]) -> None:
-    exprs = " ".join(t["expr"] for p in iter_panels(dashboards[FLEET]) for t in p["targets"])
+    exprs = " ".join(_panel_exprs(dashboards[FLEET]).values())
     for series in (
         "gearwatch_cdd",
         "gearwatch_learning_progress_ratio",

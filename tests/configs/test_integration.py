@@ -10,7 +10,9 @@ receiver inside the test.
 
 **The rules are time-compressed.** The shipped windows and ``for:`` durations
 are minutes (GearToothFault pages about 10 minutes after a fault). The test
-loads a copy derived mechanically from ``configs/prometheus/gearwatch.rules.yml``:
+loads the copy ``gearwatch rules --time-scale`` derives mechanically from
+``configs/prometheus/gearwatch.rules.yml`` (the commissioning step of
+docs/deployment.md, at 1/60 here):
 every duration literal in a ``for:`` field and in a PromQL range selector or
 ``offset`` is divided by 60 (``5m`` → ``5s``, ``10m`` → ``10s``), and nothing
 else changes (alert and recording names, label matchers, expressions,
@@ -33,12 +35,11 @@ them the tests skip, except in CI (``CI`` set) where they fail.
 from __future__ import annotations
 
 import contextlib
-import copy
 import json
 import re
 import subprocess
 import urllib.parse
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
@@ -46,6 +47,13 @@ from typing import Any, NoReturn
 import pytest
 import yaml
 
+from gearwatch.cli.rule_durations import (
+    durations,
+    map_durations,
+    map_rule_durations,
+    scale_duration,
+    scale_rules,
+)
 from gearwatch.server.pipeline_config import DEFAULT_PIPELINE
 from tests.configs.dashboards import (
     ALERTMANAGER_EXAMPLE,
@@ -70,6 +78,7 @@ from tests.configs.realservers import (
     start_prometheus,
     wait_for,
 )
+from tests.server.running import gearwatch
 
 FAULTY = "faulty"
 HEALTHY = "healthy"
@@ -86,96 +95,29 @@ WARNING_RECEIVER = "maintenance"
 
 CONDITION_TIMEOUT = 60.0
 
-
-# --- the time-compressed rules ---------------------------------------------------
-
-_DURATION = r"(?:\d+(?:ms|[smhdwy]))+"
-_DURATION_PART = re.compile(r"(\d+)(ms|[smhdwy])")
-_UNIT_SECONDS = {
-    "ms": 0.001,
-    "s": 1,
-    "m": 60,
-    "h": 3600,
-    "d": 86400,
-    "w": 7 * 86400,
-    "y": 365 * 86400,
-}
-# A PromQL string literal (left alone), and the two places a duration appears
-# in an expression: a range selector or subquery, and an offset.
-_PROMQL_STRING = re.compile(r"(\"(?:[^\"\\]|\\.)*\"|'(?:[^'\\]|\\.)*'|`[^`]*`)")
-_DURATION_CONTEXT = re.compile(
-    rf"\[\s*{_DURATION}\s*(?::\s*(?:{_DURATION})?\s*)?\]|\boffset\s+-?{_DURATION}"
-)
-_DURATION_LITERAL = re.compile(_DURATION)
-_DURATION_FIELDS = ("for", "keep_firing_for")
 _MATCHERS = re.compile(r"\{[^{}]*\}")
 
 
-def seconds(duration: str) -> float:
-    """A Prometheus duration literal in seconds (``1h30m`` → 5400.0)."""
-    assert re.fullmatch(_DURATION, duration), f"not a duration literal: {duration!r}"
-    return sum(int(n) * _UNIT_SECONDS[unit] for n, unit in _DURATION_PART.findall(duration))
+# --- the time-compressed rules ---------------------------------------------------
 
 
 def compress(duration: str) -> str:
-    """``duration`` divided by `TIME_FACTOR`, as a literal (``5m`` → ``5s``, ``30s`` → 500ms)."""
-    millis = max(1, round(seconds(duration) * 1000 / TIME_FACTOR))
-    return f"{millis // 1000}s" if millis % 1000 == 0 else f"{millis}ms"
-
-
-def map_durations(expr: str, change: Callable[[str], str]) -> str:
-    """``expr`` with every range and offset duration replaced by ``change(duration)``."""
-    parts = _PROMQL_STRING.split(expr)
-    for i in range(0, len(parts), 2):  # odd parts are string literals
-        parts[i] = _DURATION_CONTEXT.sub(
-            lambda m: _DURATION_LITERAL.sub(lambda d: change(d.group(0)), m.group(0)), parts[i]
-        )
-    return "".join(parts)
-
-
-def map_rule_durations(rules: dict[str, Any], change: Callable[[str], str]) -> dict[str, Any]:
-    """A copy of the rules with ``change`` applied to every duration.
-
-    That is a group's ``interval``, a rule's ``for:`` and ``keep_firing_for:``,
-    and the range selectors and offsets of its expression.
-    """
-    out = copy.deepcopy(rules)
-    for group in out["groups"]:
-        if "interval" in group:
-            group["interval"] = change(str(group["interval"]))
-        for rule in group["rules"]:
-            rule["expr"] = map_durations(rule["expr"], change)
-            for key in _DURATION_FIELDS:
-                if key in rule:
-                    rule[key] = change(str(rule[key]))
-    return out
+    """``duration`` divided by `TIME_FACTOR`, as `gearwatch rules` writes it."""
+    return scale_duration(duration, 1 / TIME_FACTOR)
 
 
 def time_compressed(rules: dict[str, Any]) -> dict[str, Any]:
     """The rules with every duration divided by `TIME_FACTOR`."""
-    return map_rule_durations(rules, compress)
-
-
-def durations(rules: dict[str, Any]) -> list[str]:
-    """Every duration of the rules, in order."""
-    found: list[str] = []
-
-    def keep(duration: str) -> str:
-        found.append(duration)
-        return duration
-
-    map_rule_durations(rules, keep)
-    return found
+    return scale_rules(rules, 1 / TIME_FACTOR)
 
 
 def write_compressed_rules(path: Path) -> Path:
-    """Write the time-compressed copy of the shipped rules to ``path``."""
-    text = yaml.safe_dump(time_compressed(load_rules()), allow_unicode=True, sort_keys=False)
-    path.write_text(
-        f"# Generated by {Path(__file__).name} from {RULES_FILE.name}: every duration / "
-        f"{TIME_FACTOR}.\n{text}",
-        encoding="utf-8",
+    """Write the time-compressed copy of the shipped rules with the product's command."""
+    scale = repr(1 / TIME_FACTOR)
+    result = gearwatch(
+        "rules", "--time-scale", scale, "--rules", str(RULES_FILE), "--out", str(path)
     )
+    assert result.returncode == 0, result.stderr
     return path
 
 
@@ -191,10 +133,11 @@ def promtool_check_rules(promtool: str, path: Path) -> None:
     assert result.returncode == 0, f"{path}:\n{result.stdout}{result.stderr}"
 
 
-def test_time_compressed_rules_differ_only_in_their_durations() -> None:
-    """The copy the servers load is the shipped file with only its durations scaled."""
+def test_time_compressed_rules_differ_only_in_their_durations(tmp_path: Path) -> None:
+    """The copy `gearwatch rules` writes is the shipped file with only its durations scaled."""
     shipped = load_rules()
-    compressed = time_compressed(shipped)
+    compressed = load_rules(write_compressed_rules(tmp_path / RULES_FILE.name))
+    assert compressed == time_compressed(shipped)
 
     def placeholder(duration: str) -> str:
         return "<duration>"

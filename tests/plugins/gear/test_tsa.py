@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 from scipy import stats
 
 from gearwatch.plugins.gear import SynchronousAverager
+from gearwatch.plugins.gear.tsa import unpack_array
 
 
 def direct_tsa(rows: NDArray[np.float64], window: int) -> NDArray[np.float64]:
@@ -80,10 +81,24 @@ def test_restoring_from_json_state_continues_bit_for_bit(seed: int) -> None:
     assert restored.state_dict() == through.state_dict()
 
 
-def test_state_holds_window_times_p_floats() -> None:
-    state = SynchronousAverager(window=16, samples_per_rev=1200).state_dict()
-    assert np.asarray(state["ring"]).shape == (16, 1200)
-    assert isinstance(state["ring"][0][0], float)
+def test_state_holds_window_times_p_floats_packed_exactly() -> None:
+    averager = SynchronousAverager(window=16, samples_per_rev=1200)
+    rng = np.random.default_rng(0)
+    averager.update(rng.standard_normal((3, 1200)).astype(np.float32))  # as from the wire
+    state = averager.state_dict()
+    assert state["ring"]["shape"] == [16, 1200] and state["ring"]["dtype"] == "<f4"
+    assert state["sum"]["dtype"] == "<f8"  # a running sum of float32 is not float32
+    json.dumps(state)
+    again = SynchronousAverager.from_state(state)
+    assert again.state_dict() == state
+
+
+def test_a_state_of_plain_lists_still_restores() -> None:
+    averager = SynchronousAverager(window=2, samples_per_rev=4)
+    averager.update(np.arange(8.0).reshape(2, 4))
+    state = averager.state_dict()
+    legacy = {**state, "ring": unpack_array(state["ring"]).tolist(), "sum": [4.0, 6.0, 8.0, 10.0]}
+    assert SynchronousAverager.from_state(legacy).state_dict() == state
 
 
 def test_count_and_ready_follow_the_revolutions_seen() -> None:
