@@ -22,10 +22,18 @@ Gaps. Numbers whose records a disk store lost (dropped when full, or found
 damaged) travel as ``Gap`` messages in the batch stream, in number order
 with the frames: a gap leaves only once every record below it has been sent
 on the stream, since the server moves its committed position past the gap.
+
+Acquisition overruns. Revolutions a live source lost before they were ever
+cut (`gearwatch.agent.acquisition`) are numbered like any other: each is an
+`OVERRUN_MARKER` record in the store, and a run of them leaves as one
+``Gap``. Until the wire has a reason of its own for them the Gap says
+``BUFFER_FULL`` (`OVERRUN_GAP_REASON`): the acquisition ring, or the device's
+buffer, was full. Every gap is logged once, when first sent.
 """
 
 from __future__ import annotations
 
+import bisect
 import logging
 import threading
 import time
@@ -37,7 +45,7 @@ from gearwatch.agent.disk_buffer import BUFFER_DAMAGED, BUFFER_FULL, Gap
 from gearwatch.agent.record_stores import RecordStore
 from gearwatch.v1 import ingest_pb2
 
-__all__ = ["BufferCounts", "SendBuffer"]
+__all__ = ["OVERRUN_GAP_REASON", "OVERRUN_MARKER", "BufferCounts", "SendBuffer"]
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +57,16 @@ _GAP_REASONS = {
     BUFFER_FULL: ingest_pb2.Gap.BUFFER_FULL,
     BUFFER_DAMAGED: ingest_pb2.Gap.BUFFER_DAMAGED,
 }
+OVERRUN_MARKER = b"\x00gearwatch-acquisition-overrun"
+"""A record standing for one revolution lost in acquisition.
+
+Its first byte is a protobuf tag of field number 0, which no serialised
+``Frame`` can start with, so a marker is never mistaken for a revolution.
+"""
+
+OVERRUN_GAP_REASON = ingest_pb2.Gap.BUFFER_FULL
+"""The wire reason of an acquisition overrun's Gap (the proto has no reason of its own yet)."""
+
 _GAP_BYTES = 192  # an upper bound for one Gap message (asset id of at most 128 bytes)
 
 
@@ -65,6 +83,7 @@ class BufferCounts:
     next_sequence: int | None
     dropped: int
     damaged: int
+    overruns: int = 0
 
 
 @dataclass
@@ -106,6 +125,8 @@ class SendBuffer:
         self.counts: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()
         self.examples: dict[str, str] = {}
+        self._markers: list[int] = []  # numbers of the overrun markers held, ascending
+        self._logged_through = -1  # gaps up to this number have been logged
 
     # -- the source side ---------------------------------------------------------------
 
@@ -127,6 +148,22 @@ class SendBuffer:
             self._appended.append((sequence, time.monotonic()))
             self.cond.notify_all()
             return True
+
+    def put_lost(self, count: int, stopping: threading.Event) -> bool:
+        """Number ``count`` revolutions lost in acquisition (sent as a Gap); False if stopped."""
+        for _ in range(count):
+            if not self.put(OVERRUN_MARKER, stopping):
+                return False
+            with self.cond:
+                self._markers.append(self.store.next_sequence - 1)
+        return True
+
+    def _markers_in(self, lo: int, hi: int) -> int:
+        """Overrun markers held numbered ``lo`` to ``hi``."""
+        return bisect.bisect_right(self._markers, hi) - bisect.bisect_left(self._markers, lo)
+
+    def _forget_markers(self, upto: int) -> None:
+        del self._markers[: bisect.bisect_right(self._markers, upto)]
 
     def seal(self) -> None:
         """Refuse further records; once this returns no append is under way (close the store)."""
@@ -167,8 +204,11 @@ class SendBuffer:
                 self._welcomed = False
                 self.cond.notify_all()
 
-    def welcome(self, position: ingest_pb2.AssetPosition | None) -> None:
-        """Forget what the server committed, fix or move the numbering, resend the rest."""
+    def welcome(self, position: ingest_pb2.AssetPosition | None) -> int:
+        """Forget what the server committed, fix or move the numbering, resend the rest.
+
+        Returns how many revolutions sent before are to be sent again.
+        """
         with self.cond:
             committed = position.committed_sequence if position and position.has_committed else None
             offset = self.store.offset
@@ -182,12 +222,17 @@ class SendBuffer:
             self._in_flight.clear()
             self._welcomed = True
             self.cond.notify_all()
+            return self.store.count(self.store.first_sequence, self._sent_through)
 
     def _catch_up(self, committed: int, offset: int) -> None:
         """Apply a Welcome's committed position to a store numbered before."""
         upto = min(committed - offset, self._sent_through)
         if upto >= self.store.first_sequence:
-            self.counts["acknowledged"] += self.store.count(self.store.first_sequence, upto)
+            first = self.store.first_sequence
+            markers = self._markers_in(first, upto)
+            self.counts["acknowledged"] += self.store.count(first, upto) - markers
+            self.counts["overruns"] += markers
+            self._forget_markers(upto)
             self.store.release(upto)
         self.store.settle_gaps(committed - offset)
         if committed - offset > self._sent_through:
@@ -216,6 +261,7 @@ class SendBuffer:
                 self.store.settle_gaps(batch.last_gap)
             if batch.last_record is not None:
                 self._account(batch.last_record, committed, rejected, offset)
+                self._forget_markers(batch.last_record)
             self.cond.notify_all()
 
     def _account(
@@ -233,9 +279,12 @@ class SendBuffer:
         for sequence, r in sorted(refused.items()):
             self._reject(_REASONS.get(r.reason, f"reason_{r.reason}"), sequence + offset, r.message)
         top = first - 1 if committed is None else min(last, committed - offset)
+        markers = self._markers_in(first, last)  # sent as a Gap: counted, never refused
         good = self.store.count(first, top) - sum(1 for s in refused if s <= top)
+        good -= self._markers_in(first, top)
         self.counts["acknowledged"] += good
-        missing = held - good - len(refused)
+        self.counts["overruns"] += markers
+        missing = held - markers - good - len(refused)
         if missing > 0:  # the server broke the contract: never wait for it
             self.rejected["unaccounted"] += missing
             self.examples.setdefault("unaccounted", "neither committed nor rejected in its ack")
@@ -322,33 +371,68 @@ class SendBuffer:
         ]
         if later:
             records = [r for r in records if r[0] < min(later)]
-        if not records and not due:
+        records, lost = self._split_markers(records)
+        if not records and not due and lost is None:
             # Only holes are left before the next record or gap: step over them.
             self._cursor = min([*later, self.store.next_sequence])
             return None
         frames = [self._frame(sequence, payload, offset) for sequence, payload in records]
-        gaps = [
-            ingest_pb2.Gap(
-                asset=self.asset,
-                first_sequence=max(0, g.first + offset),
-                last_sequence=max(0, g.last + offset),
-                reason=_GAP_REASONS.get(g.reason, ingest_pb2.Gap.REASON_UNSPECIFIED),
-            )
-            for g in due
-        ]
-        if records:
-            self._cursor = records[-1][0] + 1
-        else:
-            self._cursor = position
+        gaps = [self._gap(g.first, g.last, _GAP_REASONS.get(g.reason), offset) for g in due]
+        if lost is not None:
+            gaps.append(self._gap(lost[0], lost[1], OVERRUN_GAP_REASON, offset))
+        last_record = records[-1][0] if records else (lost[1] if lost else None)
+        self._cursor = position if last_record is None else last_record + 1
         if due:
             self._gap_cursor = max(g.last for g in due) + 1
-        self._in_flight.append(
-            _InFlight(
-                records[-1][0] if records else None, max(g.last for g in due) if due else None
-            )
-        )
+        self._in_flight.append(_InFlight(last_record, max(g.last for g in due) if due else None))
         self.store.sync()  # whatever the server may see is on the disk first
         return ingest_pb2.FrameBatch(frames=frames, gaps=gaps)
+
+    def _split_markers(
+        self, records: list[tuple[int, bytes]]
+    ) -> tuple[list[tuple[int, bytes]], tuple[int, int] | None]:
+        """Revolutions up to the first overrun marker; or, if the first is one, their run.
+
+        A run of markers travels alone in its batch (a Gap after the batch's
+        own gaps), so gaps and frames stay in number order.
+        """
+        run = 0
+        while run < len(records) and records[run][1] == OVERRUN_MARKER:
+            run += 1
+        if run:
+            first, last = records[0][0], records[run - 1][0]
+            for sequence, _ in records[:run]:  # markers recovered from a disk buffer
+                if not self._markers_in(sequence, sequence):
+                    bisect.insort(self._markers, sequence)
+            return [], (first, last)
+        cut = next((i for i, r in enumerate(records) if r[1] == OVERRUN_MARKER), len(records))
+        return records[:cut], None
+
+    def _gap(
+        self, first: int, last: int, reason: ingest_pb2.Gap.Reason | None, offset: int
+    ) -> ingest_pb2.Gap:
+        """One Gap message, logged the first time these numbers are sent."""
+        gap = ingest_pb2.Gap(
+            asset=self.asset,
+            first_sequence=max(0, first + offset),
+            last_sequence=max(0, last + offset),
+            reason=ingest_pb2.Gap.REASON_UNSPECIFIED if reason is None else reason,
+        )
+        if last > self._logged_through:
+            self._logged_through = last
+            cause = (
+                "acquisition overrun" if self._markers_in(first, last) else "lost from the buffer"
+            )
+            log.warning(
+                "asset %s: gap %d..%d (%d revolutions, %s) reported to the server as %s",
+                self.asset,
+                gap.first_sequence,
+                gap.last_sequence,
+                last - first + 1,
+                cause,
+                ingest_pb2.Gap.Reason.Name(gap.reason),
+            )
+        return gap
 
     def _frame(self, sequence: int, payload: bytes, offset: int) -> ingest_pb2.Frame:
         frame = ingest_pb2.Frame.FromString(payload)
@@ -375,4 +459,5 @@ class SendBuffer:
                 next_sequence=None if offset is None else self.store.next_sequence + offset,
                 dropped=self.store.dropped,
                 damaged=self.store.damaged,
+                overruns=self.counts["overruns"],
             )

@@ -72,12 +72,17 @@ class RevolutionBlock:
     load : float, ndarray of shape (n,), or None
         Operating load in the plant's unit, for the block or per revolution;
         sent as each frame's ``load``.
+    lost_before : int
+        Revolutions lost just before this block (an acquisition overrun,
+        `gearwatch.agent.acquisition`); the streaming client gives them
+        sequence numbers and reports them to the server as a ``Gap``.
     """
 
     samples: NDArray[np.float64]
     timestamps: NDArray[np.float64]
     speed_rpm: PerRevolution = None
     load: PerRevolution = None
+    lost_before: int = 0
 
     def __post_init__(self) -> None:
         if self.samples.ndim != 2 or self.timestamps.shape != (self.samples.shape[0],):
@@ -85,6 +90,8 @@ class RevolutionBlock:
                 f"a block needs samples of shape (n, samples_per_rev) and n timestamps, got "
                 f"{self.samples.shape} and {self.timestamps.shape}"
             )
+        if self.lost_before < 0:
+            raise ValueError(f"lost_before must be >= 0, got {self.lost_before}")
         for name in ("speed_rpm", "load"):
             value = getattr(self, name)
             if isinstance(value, np.ndarray) and value.shape != self.timestamps.shape:

@@ -24,6 +24,12 @@ How samples become revolutions is the framing's (`gearwatch.agent.stream_framing
 else ``framing.fs`` and ``framing.rpm``: at the constant nominal speed; else
 every ``framing.samples_per_rev`` samples (encoder-clocked sampling). Each
 revolution is stamped with the time the agent read its last sample.
+
+Without a tacho, ``mesh_teeth`` has the speed estimated from the signal: the
+mesh line of a gear of that many teeth on the shaft, searched within
+``framing.rpm·(1 ± speed_band)``, once a second (`gearwatch.agent.speed`);
+frames carry the estimate instead of the nominal speed. (Revolutions are
+still cut at the nominal speed: the estimate is the frames' operating state.)
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ from gearwatch.agent.config import ConfigError
 from gearwatch.agent.source_plugins.hookspec import SourceContext
 from gearwatch.agent.source_plugins.schema import OptionError, bounds
 from gearwatch.agent.sources import MAX_BLOCK, Pacer, RevolutionBlock, Source, SourceError
+from gearwatch.agent.speed import SpeedEstimator, mesh_speed_estimator
 from gearwatch.agent.stream_framing import (
     AngularCutter,
     Cut,
@@ -63,6 +70,7 @@ __all__ = [
     "StdinOptions",
     "StreamSource",
     "make_cutter",
+    "make_speed_estimator",
     "open_path",
     "pipe_source",
     "stdin_source",
@@ -172,6 +180,8 @@ class StreamSource:
         Turns samples into revolutions.
     speed_rpm : float or None
         Stamped on revolutions whose speed the cutter does not measure.
+    speed : SpeedEstimator or None
+        Estimates the speed from the vibration instead (no tacho).
     """
 
     def __init__(
@@ -185,8 +195,10 @@ class StreamSource:
         tacho_channel: int | None,
         cutter: StreamCutter,
         speed_rpm: float | None = None,
+        speed: SpeedEstimator | None = None,
     ) -> None:
         self.name = name
+        self._estimator = speed
         self._open = open_stream
         self._spr = samples_per_rev
         self._frames = Interleaved(channels)
@@ -229,6 +241,8 @@ class StreamSource:
             while data := stream.read(READ_BYTES):
                 frames = self._frames.push(data)
                 tacho = None if self._tacho is None else frames[:, self._tacho]
+                if self._estimator is not None:
+                    self._estimator.push(frames[:, self._channel])
                 yield from self._emit(self._cutter.push(frames[:, self._channel], tacho))
             yield from self._emit(self._cutter.finish())
         finally:
@@ -253,6 +267,8 @@ class StreamSource:
         for first in range(0, rows.shape[0], MAX_BLOCK):
             part = rows[first : first + MAX_BLOCK]
             speed = self._speed if speeds is None else speeds[first : first + MAX_BLOCK]
+            if speeds is None and self._estimator is not None and self._estimator.latest:
+                speed = self._estimator.latest
             self.revolutions += part.shape[0]
             yield RevolutionBlock(part, self._pacer.stamp(part.shape[0]), speed)
 
@@ -275,6 +291,16 @@ class StdinOptions:
         default=None,
         metadata=bounds(help="the pulse's rising-edge level (default: from its first 2 s)"),
     )
+    mesh_teeth: int | None = field(
+        default=None,
+        metadata=bounds(
+            minimum=1, help="estimate the speed from this gear's mesh line (no tacho; fs, rpm)"
+        ),
+    )
+    speed_band: float = field(
+        default=0.25,
+        metadata=bounds(above=0, help="the speed is searched within rpm·(1 ± this), < 1/3"),
+    )
 
     def __post_init__(self) -> None:
         if self.channel >= self.channels:
@@ -285,6 +311,10 @@ class StdinOptions:
             raise OptionError("tacho_channel", "another channel than the vibration's")
         if self.tacho_level is not None and self.tacho_channel is None:
             raise OptionError("tacho_level", "no value without a tacho_channel")
+        if self.mesh_teeth is not None and self.tacho_channel is not None:
+            raise OptionError("mesh_teeth", "no value with a tacho_channel (it measures the speed)")
+        if not self.speed_band < 1 / 3:
+            raise OptionError("speed_band", "a number below 1/3 (the band must be under an octave)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -317,6 +347,22 @@ def make_cutter(options: StdinOptions, context: SourceContext) -> tuple[StreamCu
     return AngularCutter(spr), framing.rpm
 
 
+def make_speed_estimator(options: StdinOptions, context: SourceContext) -> SpeedEstimator | None:
+    """The mesh-line speed estimator ``mesh_teeth`` asks for (it needs fs and rpm), or None."""
+    if options.mesh_teeth is None:
+        return None
+    framing = context.framing
+    if framing.fs is None or framing.rpm is None:
+        raise context.error(
+            "framing.fs", "framing.fs and framing.rpm (the nominal speed) with mesh_teeth"
+        )
+    if options.mesh_teeth * framing.rpm * (1 + options.speed_band) / 60.0 > framing.fs / 2:
+        raise context.error("mesh_teeth", "a mesh below fs/2 at the top of the speed band")
+    return mesh_speed_estimator(
+        fs=framing.fs, teeth=options.mesh_teeth, rpm=framing.rpm, band=options.speed_band
+    )
+
+
 def _stream_source(
     name: str, open_stream: Callable[[], ByteStream], options: StdinOptions, context: SourceContext
 ) -> Source:
@@ -330,6 +376,7 @@ def _stream_source(
         tacho_channel=options.tacho_channel,
         cutter=cutter,
         speed_rpm=speed,
+        speed=make_speed_estimator(options, context),
     )
 
 

@@ -109,6 +109,8 @@ class TransportResult:
     """Revolutions the buffer gave up unacknowledged (full disk buffer: oldest first)."""
     damaged: int = 0
     """Records found damaged in the disk buffer (on recovery or on reading)."""
+    overruns: int = 0
+    """Revolutions lost in acquisition (a live source's overruns), reported as gaps."""
 
     @property
     def rejected_total(self) -> int:
@@ -212,6 +214,7 @@ class StreamClient:
         self._source_error: BaseException | None = None
         self._reconnects = 0
         self._welcomes = 0
+        self._down_since: float | None = None  # when the last working stream ended
         self._cancel: Callable[[], object] | None = None
 
     def stop(self) -> None:
@@ -241,6 +244,7 @@ class StreamClient:
             next_sequence=counts.next_sequence,
             dropped=counts.dropped,
             damaged=counts.damaged,
+            overruns=counts.overruns,
         )
 
     def run(self, blocks: Iterable[RevolutionBlock]) -> TransportResult:
@@ -269,6 +273,10 @@ class StreamClient:
     def _produce(self, blocks: Iterable[RevolutionBlock]) -> None:
         try:
             for block in blocks:
+                if block.lost_before and not self._buffer.put_lost(
+                    block.lost_before, self._stopping
+                ):
+                    return
                 raw = np.ascontiguousarray(block.samples, dtype="<f4")
                 stamps = np.rint(np.asarray(block.timestamps) * 1e9).astype(np.int64)
                 states = zip(block.speeds(), block.loads(), strict=True)
@@ -319,6 +327,7 @@ class StreamClient:
                 return
             if self._welcomes != welcomes:
                 attempt, outage_start = 0, time.monotonic()
+                self._down_since = outage_start
             delay = self._backoff.delay(attempt)
             attempt += 1
             down = time.monotonic() - outage_start
@@ -384,15 +393,29 @@ class StreamClient:
                 grpc.StatusCode.NOT_FOUND,
             )
         position = next((p for p in welcome.positions if p.asset == self.asset), None)
-        self._buffer.welcome(position)
+        resend = self._buffer.welcome(position)
         self._limit = min(self._max_bytes, welcome.max_message_bytes or self._max_bytes)
         self._welcomes += 1
-        log.info(
-            "asset %s: connected to %s, committed %s",
+        committed = position.committed_sequence if position and position.has_committed else None
+        if self._down_since is None:
+            log.info(
+                "asset %s: connected to %s, committed %s",
+                self.asset,
+                self.target,
+                "nothing" if committed is None else committed,
+            )
+            return
+        log.warning(
+            "asset %s: reconnected to %s after %.1f s down (reconnect %d), committed %s; "
+            "resending %d revolutions",
             self.asset,
             self.target,
-            position.committed_sequence if position and position.has_committed else "nothing",
+            time.monotonic() - self._down_since,
+            self._reconnects,
+            "nothing" if committed is None else committed,
+            resend,
         )
+        self._down_since = None
 
     def _requests(self, generation: int) -> Iterator[ingest_pb2.AgentMessage]:
         yield ingest_pb2.AgentMessage(

@@ -8,7 +8,7 @@ Everything can come from a YAML file (``--config``, see
     daq-tool | gearwatch-agent --server localhost:50051 --asset gb1 --source stdin \
         --samples-per-rev 1200
 
-Sources: simulator, file, tacho, stdin, pipe, and those of installed plugins
+Sources: simulator, file, tacho, stdin, pipe, soundcard, and those of installed plugins
 (``gearwatch plugins`` lists them; docs/acquisition.md gives command lines).
 
 Exit status: 0 once every revolution is acknowledged; 1 if the server rejected
@@ -86,6 +86,16 @@ def _rate(text: str) -> str | float:
     return value
 
 
+def _period(text: str | None) -> str | float | None:
+    """``--period``: ``estimate`` or a number (checked with the source's other keys)."""
+    if text is None or text == "estimate":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        return text  # the source's schema names the key and what it expects
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The agent's options, shared by ``gearwatch-agent`` and ``gearwatch agent``."""
     parser.add_argument("files", nargs="*", type=Path, metavar="FILE", help="recordings to send")
@@ -96,7 +106,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--source",
         metavar="TYPE",
-        help="simulator, file, tacho, stdin, pipe, or a plugin's source (gearwatch plugins)",
+        help="simulator, file, tacho, stdin, pipe, soundcard, or a plugin's (gearwatch plugins)",
     )
     framing = parser.add_argument_group("framing")
     framing.add_argument("--samples-per-rev", type=int, metavar="N", help="default 1200")
@@ -115,6 +125,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--tacho-level", type=float, metavar="V", help="stdin, pipe: the pulse's edge level"
     )
     files.add_argument("--variable", metavar="NAME", help="array in a .mat file")
+    files.add_argument(
+        "--mesh-teeth",
+        type=int,
+        metavar="Z",
+        help="no tacho: speed from the mesh line of a Z-tooth gear (needs --fs, --rpm)",
+    )
+    files.add_argument(
+        "--period",
+        metavar="estimate|N",
+        help="file: samples per revolution of a recording of unknown rate (estimate: measured)",
+    )
+    files.add_argument(
+        "--period-teeth", type=int, metavar="Z", help="file: --period estimate from the mesh line"
+    )
+    files.add_argument(
+        "--period-range",
+        type=float,
+        nargs=2,
+        metavar=("MIN", "MAX"),
+        help="file: samples per revolution lie in this range (for --period estimate)",
+    )
     files.add_argument(
         "--rate",
         type=_rate,
@@ -172,6 +203,10 @@ def _overrides(args: argparse.Namespace, base: Any) -> dict[str, Any]:
         "source.path": args.path,
         "source.tacho_level": args.tacho_level,
         "source.variable": args.variable,
+        "source.mesh_teeth": args.mesh_teeth,
+        "source.period": _period(args.period),
+        "source.period_teeth": args.period_teeth,
+        "source.period_range": args.period_range,
         "source.rate": args.rate,
         "source.paths": [str(f) for f in args.files] or None,
         "batch.revolutions": args.batch_revolutions,
@@ -231,6 +266,12 @@ def _report(config: AgentConfig, source: Source, result: TransportResult) -> int
         f"{result.rejected_total} rejected ({result.resent} resent, "
         f"{result.reconnects} reconnects)"
     )
+    if result.overruns:
+        print(
+            f"{_PROG}: {result.overruns} revolutions lost in acquisition (overruns); "
+            "reported to the server as gaps",
+            file=sys.stderr,
+        )
     if result.dropped or result.damaged:
         print(
             f"{_PROG}: the buffer lost {result.dropped} revolutions (full) and found "
@@ -301,13 +342,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
-        "--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"]
+        "--log-level",
+        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+        help="default: WARNING, and connects and reconnects (INFO) always",
     )
     add_arguments(parser)
     args = parser.parse_args(argv)
     logging.basicConfig(
-        level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+        level=args.log_level or "WARNING", format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    if args.log_level is None:
+        logging.getLogger("gearwatch.agent.transport").setLevel(logging.INFO)
     return run(args)
 
 

@@ -43,6 +43,32 @@ source:
 #   tacho_channel: 1      # 0-based pulse channel (needs framing.fs); omit for encoder-
 #                         # clocked samples (every samples_per_rev one revolution)
 #   tacho_level: 2.5      # the pulse's rising-edge level (default: from its first 2 s)
+#   mesh_teeth: 20        # no tacho: estimate the speed from this gear's mesh line
+#                         # (needs framing.fs and framing.rpm; searched within rpm ± 25 %)
+
+# A sound card or USB IEPE interface through PortAudio (pip install 'gearwatch[sounddevice]').
+# source:
+#   type: soundcard
+#   device: null          # a PortAudio device index or part of its name (python -m sounddevice)
+#   channels: 2
+#   channel: 0
+#   tacho_channel: 1      # or omit, with framing.rpm (and mesh_teeth to estimate the speed)
+#   ring_seconds: 10      # samples held between the device and the sender; overruns are gaps
+# (framing.fs is the rate the device is opened at)
+
+# An NI-DAQmx task clocked by the encoder (pip install 'gearwatch[nidaqmx]', NI's driver);
+# docs/acquisition.md has the wiring and the internal-clock + counter-tacho variant.
+# source:
+#   type: nidaqmx
+#   physical_channels: [cDAQ1Mod1/ai0]
+#   clock: encoder                # one sample per encoder pulse: samples_per_rev = pulses/rev
+#   clock_terminal: /cDAQ1/PFI0
+#   index_terminal: /cDAQ1/PFI1   # the Z pulse: every (re)start at the same angle
+#   max_rate: 50000               # highest pulse rate, Hz
+#   iepe_current_ma: 2            # 0: no excitation
+#   coupling: ac
+#   sensitivity_mv_per_g: 100     # samples in g (omit: volts)
+#   range: 50                     # ± g
 
 # How revolutions are cut. Angular data needs only samples_per_rev; time-sampled
 # data also its rate fs (Hz) and either a constant rpm or a tacho channel.

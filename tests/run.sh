@@ -21,6 +21,18 @@ if ! command -v promtool >/dev/null || ! command -v prometheus-alertmanager >/de
   fi
 fi
 
+# JACK (dummy backend) and PortAudio for the sound-card source's real-stream test.
+if ! command -v jackd >/dev/null || ! ldconfig -p | grep -q libportaudio.so.2; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    log "install Debian's jackd2 and libportaudio2"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+      jackd2 libportaudio2 >/dev/null
+  else
+    echo "jackd/libportaudio2 missing and not root: the sound-card test will skip" >&2
+  fi
+fi
+
 log "ruff"
 ruff check .
 ruff format --check .

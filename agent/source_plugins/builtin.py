@@ -15,6 +15,13 @@
 ``stdin``, ``pipe``
     Interleaved little-endian float32 from standard input, or from a named
     pipe or UNIX socket (`gearwatch.agent.streams`).
+``soundcard``
+    A PortAudio input (USB IEPE interface, audio interface), with a tacho
+    channel or at the nominal speed (`gearwatch.agent.soundcard`); needs the
+    ``sounddevice`` extra.
+``nidaqmx``
+    An NI-DAQmx analog input task, clocked by the encoder or with a counter
+    tacho (`gearwatch.agent.daqmx`); needs the ``nidaqmx`` extra and NI's driver.
 """
 
 from __future__ import annotations
@@ -138,10 +145,30 @@ class FileOptions:
         default="max",
         metadata=bounds(above=0, help=_RATE_HELP + " (realtime: the recording's pace)"),
     )
+    period: Literal["estimate"] | float | None = field(
+        default=None,
+        metadata=bounds(
+            above=1,
+            help="samples per revolution of a recording of unknown rate, or estimate (no fs, rpm)",
+        ),
+    )
+    period_range: tuple[float, ...] | None = field(
+        default=None, metadata=bounds(help="[min, max] samples per revolution, for estimate")
+    )
+    period_teeth: int | None = field(
+        default=None,
+        metadata=bounds(minimum=1, help="estimate from the mesh line of this many teeth"),
+    )
 
     def __post_init__(self) -> None:
         if not isinstance(self.paths, Path) and not self.paths:
             raise OptionError("paths", "a file name or a non-empty list of them")
+        if self.period == "estimate":
+            low_high = self.period_range
+            if low_high is None or len(low_high) != 2 or not 2 <= low_high[0] < low_high[1]:
+                raise OptionError("period_range", "[min, max] samples, 2 <= min < max")
+        elif self.period_range is not None or self.period_teeth is not None:
+            raise OptionError("period", "estimate, with period_range or period_teeth given")
 
     def files(self) -> list[Path]:
         """The recordings, as a list."""
@@ -163,6 +190,10 @@ def file_source(options: FileOptions, context: SourceContext) -> Source:
     from gearwatch.agent.recordings import load_recording
 
     framing = context.framing
+    if options.period is not None and (framing.fs is not None or framing.rpm is not None):
+        raise context.error("period", "no period with framing.fs or framing.rpm (they set it)")
+    if options.period is not None and options.tacho_channel is not None:
+        raise context.error("period", "no period with a tacho_channel (the pulses set it)")
     try:
         cut = Framing(framing.samples_per_rev, fs=framing.fs, rpm=framing.rpm)
     except ValueError as exc:
@@ -175,7 +206,9 @@ def file_source(options: FileOptions, context: SourceContext) -> Source:
             variable=options.variable,
             tacho_channel=options.tacho_channel,
         )
-        revolutions = frame_recording(recording, cut)
+        period = _period(path, recording.samples, options)
+        each = cut if period is None else Framing(framing.samples_per_rev, fs=period, rpm=60.0)
+        revolutions = frame_recording(recording, each)
         if revolutions.dropped_samples:
             log.info("%s: %d samples outside whole revolutions", path, revolutions.dropped_samples)
         per_second: float | None = None
@@ -197,10 +230,32 @@ def file_source(options: FileOptions, context: SourceContext) -> Source:
     )
 
 
+def _period(path: Path, samples: Any, options: FileOptions) -> float | None:
+    """The recording's samples per revolution: given, estimated (logged), or None (framing's)."""
+    if options.period is None or options.period != "estimate":
+        return None if options.period is None else float(options.period)
+    from gearwatch.agent.speed import revolution_period
+
+    assert options.period_range is not None
+    low, high = options.period_range
+    period = revolution_period(
+        samples, min_samples=low, max_samples=high, teeth=options.period_teeth
+    )
+    if period is None:
+        raise ConfigError(
+            f"{path}: no clear mesh line of {options.period_teeth} teeth between "
+            f"{low:g} and {high:g} samples a revolution: give period as a number"
+        )
+    log.warning("%s: revolution period estimated at %.3f samples", path, period)
+    return period
+
+
 @hookimpl
 def gearwatch_register_sources(register: SourceRegistry) -> None:
-    """Register ``simulator``, ``file``, ``tacho``, ``stdin`` and ``pipe``."""
-    # Imported here: the stream module builds on this package's hookspec and schema.
+    """Register the built-in sources (the device ones import their driver only when built)."""
+    # Imported here: these modules build on this package's hookspec and schema.
+    from gearwatch.agent.daqmx import DaqmxOptions, daqmx_source
+    from gearwatch.agent.soundcard import SoundcardOptions, soundcard_source
     from gearwatch.agent.streams import PipeOptions, StdinOptions, pipe_source, stdin_source
 
     register(
@@ -232,4 +287,16 @@ def gearwatch_register_sources(register: SourceRegistry) -> None:
         pipe_source,
         options=PipeOptions,
         description="interleaved little-endian float32 from a named pipe or UNIX socket",
+    )
+    register(
+        "soundcard",
+        soundcard_source,
+        options=SoundcardOptions,
+        description="a sound-card class input through PortAudio (gearwatch[sounddevice])",
+    )
+    register(
+        "nidaqmx",
+        daqmx_source,
+        options=DaqmxOptions,
+        description="an NI-DAQmx analog input task, encoder-clocked or with a counter tacho",
     )

@@ -207,7 +207,9 @@ def test_realtime_needs_a_known_speed() -> None:
 
 def test_unknown_type_lists_the_known_ones() -> None:
     with pytest.raises(
-        ConfigError, match=r"source\.type: expected one of file, pipe, simulator, stdin, tacho"
+        ConfigError,
+        match=r"source\.type: expected one of file, nidaqmx, pipe, simulator, soundcard, stdin, "
+        r"tacho",
     ):
         build_source(source_config("camera"), FramingConfig())
 
@@ -253,7 +255,16 @@ class Raising:
 
 def test_a_plugin_cannot_take_a_built_in_name_and_a_raising_hook_skips_only_itself() -> None:
     host = SourceHost(autoload=False, extra_plugins=[Shadowing(), Raising(), InProcessPlugin()])
-    assert host.names() == ["constant", "file", "pipe", "simulator", "stdin", "tacho"]
+    assert host.names() == [
+        "constant",
+        "file",
+        "nidaqmx",
+        "pipe",
+        "simulator",
+        "soundcard",
+        "stdin",
+        "tacho",
+    ]
     reasons = [b.reason for b in host.broken()]
     assert len(reasons) == 2
     assert any("registered twice: by built-in and by plugin" in r for r in reasons)
