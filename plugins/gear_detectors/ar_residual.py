@@ -73,7 +73,7 @@ from gearwatch.plugins.base import Scores, ThresholdedDetector
 from gearwatch.plugins.detector import Block, StateError
 from gearwatch.plugins.gear import DEFAULT_SHAFT_HARMONICS, SynchronousAverager, regular_signal
 from gearwatch.plugins.gear_detectors.indicators import DEFAULT_HOP, DEFAULT_WINDOW
-from gearwatch.plugins.gear_detectors.stream import check_int
+from gearwatch.plugins.gear_detectors.stream import check_stream_params
 from gearwatch.plugins.optimal_filter import ARModel, OptimalFilterDetector
 from gearwatch.plugins.state_codec import decode_array, encode_array
 
@@ -114,16 +114,7 @@ class SynchronousResidualStream:
         shaft_harmonics: int = DEFAULT_SHAFT_HARMONICS,
         sidebands: int = 1,
     ) -> None:
-        check_int("window", window, minimum=1)
-        check_int("hop", hop, minimum=1)
-        check_int("teeth", teeth, minimum=2, optional=True)
-        check_int("shaft_harmonics", shaft_harmonics, minimum=0)
-        check_int("sidebands", sidebands, minimum=0)
-        if teeth is not None and teeth <= shaft_harmonics:
-            raise ValueError(
-                f"teeth={teeth} is not above shaft_harmonics={shaft_harmonics}: the mesh order "
-                "would be removed as a shaft order; lower shaft_harmonics"
-            )
+        check_stream_params(window, hop, teeth, shaft_harmonics, sidebands)
         self.window, self.hop, self.teeth = window, hop, teeth
         self.shaft_harmonics, self.sidebands = shaft_harmonics, sidebands
         self._averager: SynchronousAverager | None = None

@@ -70,6 +70,7 @@ __all__ = [
     "NEED_TEETH",
     "IndicatorStream",
     "check_int",
+    "check_stream_params",
 ]
 
 NEED_TEETH = frozenset({"fm0", "energy_ratio", "sideband_level", "envelope_m2", "envelope_m4"})
@@ -115,6 +116,26 @@ def check_int(name: str, value: Any, *, minimum: int, optional: bool = False) ->
         raise ValueError(f"{name} must be an integer >= {minimum}{extra}, got {value!r}")
 
 
+def check_stream_params(
+    window: int, hop: int, teeth: int | None, shaft_harmonics: int, sidebands: int
+) -> None:
+    """Raise `ValueError` for a window, hop or mesh description a TSA stream cannot use.
+
+    The mesh order must lie above the shaft orders, or the regular signal
+    would take the mesh out as a shaft order.
+    """
+    check_int("window", window, minimum=1)
+    check_int("hop", hop, minimum=1)
+    check_int("teeth", teeth, minimum=2, optional=True)
+    check_int("shaft_harmonics", shaft_harmonics, minimum=0)
+    check_int("sidebands", sidebands, minimum=0)
+    if teeth is not None and teeth <= shaft_harmonics:
+        raise ValueError(
+            f"teeth={teeth} is not above shaft_harmonics={shaft_harmonics}: the mesh order "
+            "would be removed as a shaft order; lower shaft_harmonics"
+        )
+
+
 class IndicatorStream:
     """Sliding TSA of ``window`` revolutions and the named indicators every ``hop``.
 
@@ -156,21 +177,12 @@ class IndicatorStream:
         unknown = sorted(set(self.names) - set(INDICATORS))
         if unknown:
             raise ValueError(f"unknown indicators {unknown} (known: {', '.join(INDICATORS)})")
-        check_int("window", window, minimum=1)
-        check_int("hop", hop, minimum=1)
-        check_int("teeth", teeth, minimum=2, optional=True)
-        check_int("shaft_harmonics", shaft_harmonics, minimum=0)
-        check_int("sidebands", sidebands, minimum=0)
+        check_stream_params(window, hop, teeth, shaft_harmonics, sidebands)
         needing = sorted(set(self.names) & NEED_TEETH)
         if teeth is None and needing:
             raise ValueError(
                 f"{', '.join(needing)}: defined about the mesh order, so needs the tooth count of "
                 "the monitored gear: set teeth"
-            )
-        if teeth is not None and teeth <= shaft_harmonics:
-            raise ValueError(
-                f"teeth={teeth} is not above shaft_harmonics={shaft_harmonics}: the mesh order "
-                "would be removed as a shaft order; lower shaft_harmonics"
             )
         self.window, self.hop, self.teeth = window, hop, teeth
         self.shaft_harmonics, self.sidebands = shaft_harmonics, sidebands
