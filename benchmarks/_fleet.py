@@ -29,6 +29,7 @@ from gearwatch.server.ingest import Ingest
 from gearwatch.server.metrics import ServerMetrics
 from gearwatch.server.pipeline_config import DEFAULT_PIPELINE, DetectorSpec, PipelineConfig
 from gearwatch.server.plugin_host import PluginHost
+from gearwatch.server.record_codec import encode_record
 from gearwatch.server.state import AssetState
 from gearwatch.server.store import SqliteStateStore
 
@@ -50,7 +51,7 @@ PIPELINES: dict[str, PipelineConfig] = {
     "optimal_filter": PipelineConfig((DetectorSpec("optimal_filter", "optimal_filter"),)),
     "noop": PipelineConfig((DetectorSpec("noop", "noop"),)),
 }
-"""The server's three detectors, the paper's detector alone, and the no-op baseline."""
+"""The default pipeline (four detectors), the paper's detector alone, and the no-op baseline."""
 
 _TEACH_REVOLUTIONS = 64
 """Revolutions the template asset sees: the 50 it learns on, then a few monitored."""
@@ -122,7 +123,7 @@ def seed_store(path: Path, pipeline: str, assets: Sequence[str]) -> int:
     Returns
     -------
     int
-        The bytes of persisted state per asset (the JSON text of one row).
+        The bytes of persisted state per asset (its row and parts, as the store writes them).
     """
     last_sequence, state, revolutions_done = _template_state(pipeline)
     states = {asset: dataclasses.replace(state, asset=asset) for asset in assets}
@@ -135,4 +136,5 @@ def seed_store(path: Path, pipeline: str, assets: Sequence[str]) -> int:
             record = store.load(assets[0])
         if record is None or record.state != states[assets[0]]:
             raise RuntimeError(f"{path}: the seeded state does not read back")
-    return len(state.to_json().encode())
+    encoded = encode_record(state)
+    return len(encoded.text) + sum(len(body) for body, _ in encoded.parts.values())

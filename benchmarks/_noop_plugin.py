@@ -46,9 +46,13 @@ class NoopDetector:
         """Score 0 for each revolution, never flagged."""
         return _results(block.shape[0])
 
+    def params(self) -> Mapping[str, Any]:
+        """No parameters (the Detector protocol asks for them)."""
+        return {}
+
     def save_state(self) -> dict[str, Any]:
         """Only the phase: the state a real detector saves is what the benchmark leaves out."""
-        return {"version": 1, "phase": self._phase.value}
+        return {"version": 1, "detector": self.kind, "params": {}, "phase": self._phase.value}
 
     def restore_state(self, state: Mapping[str, Any]) -> None:
         """Restore the phase; raises `StateError` for anything else."""

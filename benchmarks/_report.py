@@ -163,6 +163,25 @@ def _memory_rows(result: dict[str, Any], scaling: dict[str, Any] | None) -> list
     return out
 
 
+def _commit_rows(result: dict[str, Any]) -> list[Row]:
+    out = []
+    for pipeline, r in result["pipelines"].items():
+        written, whole = r["bytes_per_asset_batch"], r["whole_record_bytes"]
+        is_target = pipeline == "all"
+        out.append(
+            Row(
+                f"6 commit {pipeline}, {r['assets']} assets, 16 rev/batch",
+                f"{_n(written / 1e3)} kB/asset·batch, "
+                f"{r['records_per_transaction']:.1f} assets per fsync",
+                f"whole record {_n(whole / 1e3)} kB, 1 asset per fsync",
+                f"{_times(whole / written)} fewer bytes",
+                "≤ 2 kB" if is_target else "-",
+                _verdict_below(written, result["target_bytes"] + 1) if is_target else "-",
+            )
+        )
+    return out
+
+
 def _scaling_rows(result: dict[str, Any]) -> list[Row]:
     first = result["points"][0]["revolutions_per_cpu_second"]
     return [
@@ -191,6 +210,8 @@ def rows(results: dict[str, Any]) -> list[Row]:
         out += _latency_rows(results["latency"])
     if "memory" in results:
         out += _memory_rows(results["memory"], results.get("scaling"))
+    if "commit" in results:
+        out += _commit_rows(results["commit"])
     if "scaling" in results:
         out += _scaling_rows(results["scaling"])
     return out
@@ -216,7 +237,7 @@ def notes(results: dict[str, Any]) -> str:
             "Server CPU split (no-op server at 1 and 64 rev/msg, all-detector server at 64): "
             f"{c['noop_us_per_message']:.0f} µs per message + "
             f"{c['noop_us_per_revolution']:.1f} µs per revolution without detectors, "
-            f"+ {c['detectors_us_per_revolution']:.1f} µs per revolution for the three detectors."
+            f"+ {c['detectors_us_per_revolution']:.1f} µs per revolution for the default detectors."
         )
     profile = results.get("profile")
     if profile is not None:

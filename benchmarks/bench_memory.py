@@ -9,10 +9,11 @@ revolutions, the filters their memory, the board each asset's latest values).
 ingest was built to after the blocks, divided by the number of assets; the
 allocation sites are grouped into detector state (``plugins/``), server
 bookkeeping (``server/``) and the rest (the JSON decoder's lists and dicts the
-state keeps, numpy internals). The persisted state per asset is the JSON text
-of one row of the store. A gRPC stream per connected agent (a pool thread and
-its call) is not counted here: the scaling benchmark measures the whole
-server process's resident memory per connected asset.
+state keeps, numpy internals). The persisted state per asset is what the store
+writes for it (its row and parts, `gearwatch.server.record_codec`). A gRPC
+stream per connected agent (a pool thread and its call) is not counted here:
+the scaling benchmark measures the whole server process's resident memory per
+connected asset.
 """
 
 from __future__ import annotations

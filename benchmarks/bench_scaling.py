@@ -1,6 +1,6 @@
 """Benchmark 5: how throughput and memory grow from 1 to 5,000 assets (with a plot).
 
-For each fleet size a fresh server (pinned to one CPU, all three detectors)
+For each fleet size a fresh server (pinned to one CPU, the default pipeline)
 restores that many monitoring assets from a seeded store, and one stream per
 asset sends 16-revolution messages as fast as acks allow (one in flight per
 stream). Reported per fleet size: revolutions per server CPU second; how long

@@ -33,7 +33,7 @@ from _server_process import ServerProcess
 __all__ = ["TARGET", "run"]
 
 TARGET = 33_000.0
-"""Revolutions per second on one core with all three detectors (2,000 gearboxes at 20 kHz)."""
+"""Revolutions per second on one core with the default pipeline (2,000 gearboxes at 20 kHz)."""
 
 PIPELINES = ("noop", "optimal_filter", "all")
 BATCHES = (1, 16, 64)

@@ -26,6 +26,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import bench_commit
 import bench_detectors
 import bench_latency
 import bench_memory
@@ -37,7 +38,7 @@ from _report import notes, render, rows
 
 __all__ = ["BENCHMARKS", "main"]
 
-BENCHMARKS = ("detectors", "memory", "server", "latency", "scaling", "profile")
+BENCHMARKS = ("detectors", "memory", "commit", "server", "latency", "scaling", "profile")
 """In the order they run; the profile runs last, and only if a target was missed."""
 
 _HERE = Path(__file__).resolve().parent
@@ -96,6 +97,7 @@ def _run(args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
     jobs: dict[str, Callable[[], dict[str, Any]]] = {
         "detectors": lambda: bench_detectors.run(quick=q, cpu=cpus[0]),
         "memory": lambda: bench_memory.run(quick=q, workdir=workdir),
+        "commit": lambda: bench_commit.run(quick=q, workdir=workdir),
         "server": lambda: bench_server.run(quick=q, workdir=workdir, cpus=cpus),
         "latency": lambda: bench_latency.run(quick=q, workdir=workdir, cpus=cpus),
         "scaling": lambda: bench_scaling.run(quick=q, workdir=workdir, cpus=cpus),

@@ -85,8 +85,10 @@ def load_yaml(path: Path) -> Any:
         raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{path}: not UTF-8 text: {exc}") from exc
+    loader: _UniqueKeyLoader | None = None
     try:
-        return yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader: plain data only
+        loader = _UniqueKeyLoader(text)  # a SafeLoader: plain data only (as yaml.load does)
+        return loader.get_single_data()
     except _DuplicateKeyError as exc:
         raise ConfigError(
             f"{path}: line {exc.line}: key {exc.key!r} appears again (first on line "
@@ -98,3 +100,6 @@ def load_yaml(path: Path) -> Any:
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
         problem = getattr(exc, "problem", None) or str(exc)
         raise ConfigError(f"{path}: not valid YAML{where}: {problem}") from exc
+    finally:
+        if loader is not None:
+            loader.dispose()

@@ -19,6 +19,7 @@ from prometheus_client import CollectorRegistry
 
 from gearwatch.server.auth import AuthInterceptor
 from gearwatch.server.config import ServerConfig, split_host_port
+from gearwatch.server.detector_runner import DetectorRunner
 from gearwatch.server.grpc_service import build_grpc_server, shutdown
 from gearwatch.server.ingest import Ingest
 from gearwatch.server.metrics import ServerMetrics
@@ -42,7 +43,13 @@ class ServerApp:
     registry : CollectorRegistry or None
         Metrics registry; None makes a fresh one with the process collectors.
     host : PluginHost or None
-        Detector plugins; None loads the installed ones.
+        Detector plugins; None loads the installed ones.    detector_deadline : float or None
+        Seconds a batch's detector work may take before the overrunning
+        detector is quarantined on that asset (`gearwatch.server.ingest.Ingest`);
+        None: the configuration's ``detector_work.deadline_seconds``.
+    detector_workers : int or None
+        Batches whose detectors run at once; None: the configuration's
+        ``detector_work.workers`` (by default one per core).
     """
 
     def __init__(
@@ -51,8 +58,13 @@ class ServerApp:
         *,
         registry: CollectorRegistry | None = None,
         host: PluginHost | None = None,
+        detector_deadline: float | None = None,
+        detector_workers: int | None = None,
     ) -> None:
         self.config = config
+        work = config.detector_work
+        self._deadline = work.deadline_seconds if detector_deadline is None else detector_deadline
+        self._workers = work.workers if detector_workers is None else detector_workers
         self._registry = registry
         self._host = host
         self._started = False
@@ -75,8 +87,16 @@ class ServerApp:
                 metrics.registry,
                 version=metrics.version,
                 tls=None if https is None else https_context(https),
+                board=metrics.collector,
             )
-            self.ingest = Ingest(self.config, self._store, metrics, self._host or PluginHost())
+            self.ingest = Ingest(
+                self.config,
+                self._store,
+                metrics,
+                self._host or PluginHost(),
+                runner=DetectorRunner(self._workers),
+                deadline=self._deadline,
+            )
             grpc_config, tls, auth = self.config.grpc, self.config.tls, self.config.auth
             self._grpc, self._health, self.grpc_port = build_grpc_server(
                 self.ingest,
@@ -109,6 +129,8 @@ class ServerApp:
         if self._http is not None:
             self._http.stop()
             self._http = None
+        if self.ingest is not None:
+            self.ingest.close()
         if self._store is not None:
             self._store.close()
             self._store = None

@@ -20,6 +20,7 @@ from typing import Any
 
 from gearwatch.common.config_file import load_yaml
 from gearwatch.common.ids import check_asset_id, split_host_port
+from gearwatch.server.detector_runner import DEFAULT_DEADLINE_SECONDS
 from gearwatch.server.pipeline_config import (
     DEFAULT_PIPELINE,
     ConfigError,
@@ -39,6 +40,7 @@ __all__ = [
     "DEFAULT_STATE_FILE",
     "OVERRIDE_KEYS",
     "ConfigError",
+    "DetectorWorkConfig",
     "GrpcConfig",
     "MetricsConfig",
     "ServerConfig",
@@ -84,6 +86,19 @@ class GrpcConfig:
 
 
 @dataclass(frozen=True)
+class DetectorWorkConfig:
+    """Where batches' detector work runs (`gearwatch.server.detector_runner`).
+
+    ``workers`` batches compute at once (None: one per core);
+    ``deadline_seconds`` is how long one batch's detector work may take
+    before the detector running is quarantined on that asset.
+    """
+
+    workers: int | None = None
+    deadline_seconds: float = DEFAULT_DEADLINE_SECONDS
+
+
+@dataclass(frozen=True)
 class MetricsConfig:
     """The Prometheus endpoint (``/metrics``, landing page at ``/``); HTTPS with ``tls``."""
 
@@ -117,6 +132,8 @@ class ServerConfig:
         The file read, if any (for messages).
     tls, auth : TlsFiles, AuthConfig or None
         The gRPC port's TLS and its identities (``gearwatch.server.security_config``).
+    detector_work : DetectorWorkConfig
+        Workers and the deadline of a batch's detector work.
     """
 
     grpc: GrpcConfig = GrpcConfig()
@@ -128,6 +145,7 @@ class ServerConfig:
     source: Path | None = None
     tls: TlsFiles | None = None
     auth: AuthConfig | None = None
+    detector_work: DetectorWorkConfig = DetectorWorkConfig()
 
     def pipeline_for(self, asset: str) -> PipelineConfig | None:
         """The pipeline ``asset`` runs, or None if the server refuses it."""
@@ -199,6 +217,25 @@ def _grpc(data: Any, where: str) -> GrpcConfig:
     )
 
 
+def _detector_work(data: Any, where: str) -> DetectorWorkConfig:
+    section = _section(data, where, {"workers", "deadline_seconds"})
+    default = DetectorWorkConfig()
+    workers = section.get("workers")
+    if workers is not None:
+        workers = _int(workers, f"{where}.workers", 1, 1024)
+    deadline = section.get("deadline_seconds", default.deadline_seconds)
+    if (
+        isinstance(deadline, bool)
+        or not isinstance(deadline, int | float)
+        or not 0.01 <= deadline <= 3600
+    ):
+        raise ConfigError(
+            f"{where}.deadline_seconds: expected a number of seconds from 0.01 to 3600, "
+            f"got {deadline!r}"
+        )
+    return DetectorWorkConfig(workers=workers, deadline_seconds=float(deadline))
+
+
 def _metrics(data: Any, where: str, base: Path) -> MetricsConfig:
     section = _section(data, where, {"listen", "tls"})
     return MetricsConfig(
@@ -247,6 +284,7 @@ _TOP_KEYS = {
     "assets",
     "tls",
     "auth",
+    "detector_work",
 }
 
 
@@ -265,6 +303,7 @@ def _parse(data: Any, source: str, base: Path) -> ServerConfig:
         assets=_assets(top.get("assets"), f"{source}: assets", default),
         tls=tls,
         auth=auth,
+        detector_work=_detector_work(top.get("detector_work"), f"{source}: detector_work"),
     )
 
 

@@ -57,6 +57,7 @@ __all__ = [
     "MAX_SPEED_RPM",
     "MIN_SAMPLES_PER_REV",
     "PROTOCOL_VERSION",
+    "DecodedSamples",
     "FrameSink",
     "HelloInfo",
     "ProtocolError",
@@ -66,6 +67,7 @@ __all__ = [
     "ValidFrame",
     "check_asset_id",
     "decode_frame",
+    "decode_samples",
     "parse_hello",
 ]
 
@@ -293,6 +295,7 @@ def decode_frame(
     expected_samples_per_rev: int | None,
     last_sequence: int | None,
     now: float | None = None,
+    decoded: DecodedSamples | None = None,
 ) -> ValidFrame | Rejection:
     """Decode one frame, or say why it cannot be applied.
 
@@ -308,6 +311,9 @@ def decode_frame(
         above it. ``None`` if there is none.
     now : float or None
         The server's clock in Unix seconds, for the timestamp check; None reads it.
+    decoded : DecodedSamples or None
+        The frame's samples already decoded with its batch (`decode_samples`);
+        None decodes them here.
 
     Returns
     -------
@@ -344,12 +350,12 @@ def decode_frame(
             RejectReason.WRONG_LENGTH,
             f"samples_per_rev {spr} differs from the asset's {expected_samples_per_rev}",
         )
-    raw = np.frombuffer(data, dtype="<f4")
-    finite = np.isfinite(raw)
-    if not finite.all():
+    if decoded is None:
+        decoded = _decode_one(data)
+    if decoded.non_finite:
         return reject(
             RejectReason.NON_FINITE,
-            f"{int(finite.size - np.count_nonzero(finite))} of {spr} samples are NaN or infinite",
+            f"{decoded.non_finite} of {spr} samples are NaN or infinite",
         )
     speed: float | None = None
     if frame.HasField("speed_rpm"):
@@ -364,16 +370,63 @@ def decode_frame(
         load = frame.load
         if not math.isfinite(load):
             return reject(RejectReason.NON_FINITE, f"load is {load}")
-    samples = raw.astype(np.float64)
-    samples.flags.writeable = False
     return ValidFrame(
         asset=frame.asset,
         sequence=frame.sequence,
         timestamp=frame.timestamp_unix_nano / 1e9,
         speed_rpm=speed,
-        samples=samples,
+        samples=decoded.samples,
         load=load,
     )
+
+
+@dataclass(frozen=True)
+class DecodedSamples:
+    """A frame's samples as float64 (read-only) and how many of them are not finite."""
+
+    samples: NDArray[np.float64]
+    non_finite: int
+
+
+def _decode_one(data: bytes) -> DecodedSamples:
+    samples = np.frombuffer(data, dtype="<f4").astype(np.float64)
+    samples.flags.writeable = False
+    finite = np.isfinite(samples)
+    return DecodedSamples(samples, int(finite.size - np.count_nonzero(finite)))
+
+
+def decode_samples(frames: Sequence[ingest_pb2.Frame]) -> list[DecodedSamples | None]:
+    """Every frame's samples decoded together: one join, ``frombuffer`` and ``isfinite``.
+
+    Per revolution, numpy's call overhead costs more than its arithmetic; a
+    batch of one revolution length is decoded as one matrix, each frame's
+    samples a read-only row of it. None for a frame whose byte count does not
+    fit its ``samples_per_rev`` (`decode_frame` rejects it before it needs
+    its samples).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from gearwatch.v1 import ingest_pb2
+    >>> rows = np.arange(16, dtype="<f4").reshape(2, 8)
+    >>> frames = [ingest_pb2.Frame(samples_per_rev=8, samples=r.tobytes()) for r in rows]
+    >>> [float(d.samples[1]) for d in decode_samples(frames) if d is not None]
+    [1.0, 9.0]
+    """
+    out: list[DecodedSamples | None] = [None] * len(frames)
+    by_length: dict[int, list[int]] = {}
+    for i, frame in enumerate(frames):
+        spr = frame.samples_per_rev
+        if MIN_SAMPLES_PER_REV <= spr <= MAX_SAMPLES_PER_REV and len(frame.samples) == 4 * spr:
+            by_length.setdefault(spr, []).append(i)
+    for spr, indices in by_length.items():
+        joined = b"".join([frames[i].samples for i in indices])
+        matrix = np.frombuffer(joined, dtype="<f4").reshape(len(indices), spr).astype(np.float64)
+        matrix.flags.writeable = False
+        non_finite = spr - np.count_nonzero(np.isfinite(matrix), axis=1)
+        for row, (i, bad) in enumerate(zip(indices, non_finite.tolist(), strict=True)):
+            out[i] = DecodedSamples(matrix[row], bad)
+    return out
 
 
 class StreamValidator:
@@ -412,8 +465,19 @@ class StreamValidator:
         """Forget cached lengths, so each batch asks the sink afresh."""
         self._lengths.clear()
 
-    def check(self, frame: ingest_pb2.Frame) -> ValidFrame | Rejection:
-        """Validate ``frame``; a valid one advances its asset's last sequence."""
+    def check_batch(self, frames: Sequence[ingest_pb2.Frame]) -> list[ValidFrame | Rejection]:
+        """`check` every frame of a batch in order, their samples decoded together."""
+        decoded = decode_samples(frames)
+        return [self.check(f, d) for f, d in zip(frames, decoded, strict=True)]
+
+    def check(
+        self, frame: ingest_pb2.Frame, decoded: DecodedSamples | None = None
+    ) -> ValidFrame | Rejection:
+        """Validate ``frame``; a valid one advances its asset's last sequence.
+
+        ``decoded`` is its samples as `decode_samples` gave them, if done for
+        the batch.
+        """
         asset = frame.asset
         if asset not in self._hello:
             return Rejection(
@@ -435,6 +499,7 @@ class StreamValidator:
             frame,
             expected_samples_per_rev=self._lengths[asset],
             last_sequence=self._last[asset],
+            decoded=decoded,
         )
         if isinstance(result, ValidFrame):
             self._last[asset] = result.sequence

@@ -233,13 +233,13 @@ class IngestServicer:
     max_message_bytes : int
         The server's message limit, told to agents in the Welcome.
     max_concurrent_batches : int or None
-        Batches processed at the same time (default: twice the number of
+        Batches validated at the same time (default: twice the number of
         cores, at least 4). Every stream holds a thread; with a thousand of them
         runnable at once the interpreter spends its time handing the GIL around
         (the server benchmark measured p99 latency 313 ms ungated, 73 ms gated
         at 1,000 assets). Waiting streams keep their place and their
-        connection. More than one slot per core keeps a slow detector on one
-        asset from holding up the others.
+        connection. The sink gates its detector work the same way
+        (`gearwatch.server.ingest.Ingest`).
     """
 
     def __init__(
@@ -323,30 +323,14 @@ class IngestServicer:
         validator: StreamValidator,
         committed: dict[str, int | None],
     ) -> ingest_pb2.ServerMessage:
-        """Validate, apply per asset, and answer; the Ack leaves only after every apply."""
-        with self._working:
-            return self._process(batch, validator, committed)
+        """Validate, apply per asset, and answer; the Ack leaves only after every apply.
 
-    def _process(
-        self,
-        batch: ingest_pb2.FrameBatch,
-        validator: StreamValidator,
-        committed: dict[str, int | None],
-    ) -> ingest_pb2.ServerMessage:
-        validator.begin_batch()
-        groups: dict[str, list[ValidFrame]] = {}
-        rejections: list[Rejection] = []
-        # Gaps lie below the batch's frames: they are committed first (gearwatch.server.gaps).
-        touched = dict.fromkeys(apply_gaps(batch.gaps, committed, self._sink, validator))
-        for frame in batch.frames:
-            result = validator.check(frame)
-            if isinstance(result, Rejection):
-                rejections.append(result)
-                self._sink.reject(result)
-            else:
-                groups.setdefault(result.asset, []).append(result)
-            if frame.asset in committed:
-                touched[frame.asset] = None
+        Validation runs under the batch gate; the sink gates its own detector
+        work and waits for its commit outside any gate (`Ingest.apply`), so
+        batches waiting for one group commit do not hold slots.
+        """
+        with self._working:
+            groups, rejections, touched = self._validate(batch, validator, committed)
         for asset, frames in groups.items():
             position = self._sink.apply(asset, frames)
             if position >= 0:  # a sink that committed nothing may answer -1
@@ -358,6 +342,29 @@ class IngestServicer:
                 rejections=[r.to_proto() for r in rejections],
             )
         )
+
+    def _validate(
+        self,
+        batch: ingest_pb2.FrameBatch,
+        validator: StreamValidator,
+        committed: dict[str, int | None],
+    ) -> tuple[dict[str, list[ValidFrame]], list[Rejection], dict[str, None]]:
+        """The batch's valid frames by asset, its rejections, and the assets its Ack reports."""
+        validator.begin_batch()
+        groups: dict[str, list[ValidFrame]] = {}
+        rejections: list[Rejection] = []
+        # Gaps lie below the batch's frames: they are committed first (gearwatch.server.gaps).
+        touched = dict.fromkeys(apply_gaps(batch.gaps, committed, self._sink, validator))
+        frames = batch.frames
+        for frame, result in zip(frames, validator.check_batch(frames), strict=True):
+            if isinstance(result, Rejection):
+                rejections.append(result)
+                self._sink.reject(result)
+            else:
+                groups.setdefault(result.asset, []).append(result)
+            if frame.asset in committed:
+                touched[frame.asset] = None
+        return groups, rejections, touched
 
 
 class AdminServicer:

@@ -24,6 +24,7 @@ like a block before it replaces the asset's state in memory.
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
@@ -35,6 +36,12 @@ import numpy as np
 from gearwatch.plugins.detector import Phase
 from gearwatch.server.baseline import decode_baseline, restore_baseline
 from gearwatch.server.config import ServerConfig
+from gearwatch.server.detector_runner import (
+    DEFAULT_DEADLINE_SECONDS,
+    DeadlineExceededError,
+    DeadlineNotStartedError,
+    DetectorRunner,
+)
 from gearwatch.server.evidence import EvidenceStore
 from gearwatch.server.frames import Rejection, ValidFrame
 from gearwatch.server.grpc_service import (
@@ -100,12 +107,34 @@ class Ingest:
         The exposition the results go to.
     host : PluginHost
         Builds the detectors.
+    runner : DetectorRunner or None
+        Where batches' detector work runs (default: one worker per core),
+        each batch within ``deadline`` seconds. Bounding the workers keeps a
+        thousand stream threads from trading the GIL; the commit is waited
+        for outside it, so every asset whose batch is done joins the next
+        group commit.
+    deadline : float
+        Seconds a batch's detector work may take. A detector that overruns
+        is quarantined on that asset (logged once, counted in
+        ``gearwatch_detector_errors_total``, skipped until the server
+        restarts or the asset re-learns); the asset's pipeline is restored
+        from its last commit and the batch runs again without it, so the
+        batch is acknowledged after one deadline and no other asset waits.
     """
 
     def __init__(
-        self, config: ServerConfig, store: StateStore, metrics: ServerMetrics, host: PluginHost
+        self,
+        config: ServerConfig,
+        store: StateStore,
+        metrics: ServerMetrics,
+        host: PluginHost,
+        *,
+        runner: DetectorRunner | None = None,
+        deadline: float = DEFAULT_DEADLINE_SECONDS,
     ) -> None:
         self._config = config
+        self._runner = runner or DetectorRunner()
+        self._deadline = deadline
         self._store = store
         self._metrics = metrics
         self._host = host
@@ -196,6 +225,10 @@ class Ingest:
                     identity.plugin_version,
                 )
 
+    def close(self) -> None:
+        """Stop the detector workers once their current batch is done (the server stops)."""
+        self._runner.close()
+
     # -- FrameSink ---------------------------------------------------------------------
 
     def open_assets(self, assets: Sequence[str]) -> dict[str, int | None]:
@@ -233,23 +266,19 @@ class Ingest:
             ]
             if not fresh:
                 return served.last_sequence if served.last_sequence is not None else -1
-            block = np.stack([f.samples for f in fresh])
-            speed, load = _operating_state(fresh) if served.pipeline.binned else (None, None)
-            scored = served.pipeline.process(block, speed_rpm=speed, load=load)
             last = fresh[-1]
             try:
-                served.latest = _latest_values(
-                    served.latest, scored, served.pipeline.stale_latest()
-                )
-                served.samples_per_rev = int(block.shape[1])
-                served.last_timestamp = last.timestamp
-                state = served.record()
-                self._store.commit(asset, last.sequence, state, served.pipeline.revolutions)
+                done = self._run_detectors(served, fresh)
+                self._store.commit(asset, last.sequence, done.state, served.pipeline.revolutions)
             except Exception:
-                log.exception("asset %s: commit failed; reloading the last committed state", asset)
+                log.exception("asset %s: batch not committed; reloading the committed state", asset)
                 self._reload(served)
                 raise
+            served.latest = done.latest
+            served.samples_per_rev = done.state.samples_per_rev
+            served.last_timestamp = last.timestamp
             served.last_sequence = last.sequence
+            scored = done.scored
             self._evidence.observe(asset, served.pipeline, scored, fresh)
             self._metrics.board.record(
                 asset, scored, served.pipeline.slots, served.pipeline.revolutions, last.timestamp
@@ -260,8 +289,56 @@ class Ingest:
         self._metrics.observe_latency(time.monotonic() - started)
         return last.sequence
 
+    def _run_detectors(self, served: _Asset, fresh: Sequence[ValidFrame]) -> _Computed:
+        """The batch's results and record, computed on a runner worker within the deadline.
+
+        A detector that overruns is quarantined (`_quarantine`) and the batch
+        runs again on the restored pipeline; so does a batch that waited its
+        whole deadline for a worker (the overrunning ones have been replaced).
+        """
+        for _ in range(len(served.pipeline.slots) + _WAIT_RETRIES + 1):
+            pipeline, latest = served.pipeline, served.latest
+            try:
+                work = functools.partial(_compute, pipeline, served.identities, latest, fresh)
+                return self._runner.run(work, deadline=self._deadline)
+            except DeadlineNotStartedError:
+                continue
+            except DeadlineExceededError:
+                self._quarantine(served, pipeline.running)
+        raise DeadlineExceededError(f"asset {served.name!r}: no detector work finished in time")
+
+    def _quarantine(self, served: _Asset, hung: str | None) -> None:
+        """Take ``hung`` out of the asset's pipeline, restored from its last commit.
+
+        The overrunning call still holds the old pipeline, so it is given up
+        whole: the new one has every other detector as last committed, and
+        carries the error counts on (a counter must not go back).
+        """
+        old = served.pipeline
+        if hung is None:
+            raise DeadlineExceededError(
+                f"asset {served.name!r}: the batch overran {self._deadline:g} s outside any "
+                "detector (sensor-fault screen or state capture)"
+            )
+        log.error(
+            "asset %s: detector %s overran the batch deadline of %g s: quarantined on this "
+            "asset (not run until the server restarts or the asset re-learns)",
+            served.name,
+            hung,
+            self._deadline,
+        )
+        restored = self._load(served.name, self._store.load(served.name)).pipeline
+        restored.quarantined = old.quarantined | {hung}
+        for before, after in zip(old.slots, restored.slots, strict=True):
+            after.errors, after.last_error = before.errors, before.last_error
+            if after.name == hung:
+                after.errors += 1
+                after.last_error = f"timeout: overran the batch deadline of {self._deadline:g} s"
+        served.pipeline = restored
+
     def _reload(self, served: _Asset) -> None:
         fresh = self._load(served.name, self._store.load(served.name))
+        fresh.pipeline.quarantined = served.pipeline.quarantined
         served.pipeline = fresh.pipeline
         served.last_sequence = fresh.last_sequence
         served.samples_per_rev = fresh.samples_per_rev
@@ -463,6 +540,44 @@ class Ingest:
                     AssetStatusData(a.name, a.last_sequence, a.pipeline.revolutions, detectors)
                 )
         return rows
+
+
+_WAIT_RETRIES = 2
+"""Times a batch may wait a whole deadline for a worker before its stream fails."""
+
+
+@dataclass(frozen=True)
+class _Computed:
+    """What a batch's detector work gives: its results, latest values and record."""
+
+    scored: list[Scored]
+    latest: dict[str, LatestResult]
+    state: AssetState
+
+
+def _compute(
+    pipeline: AssetPipeline,
+    identities: Sequence[SlotIdentity],
+    latest: dict[str, LatestResult],
+    fresh: Sequence[ValidFrame],
+) -> _Computed:
+    """Run ``fresh`` through ``pipeline`` and capture the record (on a runner worker).
+
+    It changes nothing but ``pipeline``: if it overruns, the caller drops the
+    pipeline and nothing else holds what it was doing.
+    """
+    block = np.stack([f.samples for f in fresh])
+    speed, load = _operating_state(fresh) if pipeline.binned else (None, None)
+    scored = pipeline.process(block, speed_rpm=speed, load=load)
+    latest = _latest_values(latest, scored, pipeline.stale_latest())
+    state = capture(
+        pipeline,
+        identities,
+        latest=latest,
+        samples_per_rev=int(block.shape[1]),
+        last_timestamp=fresh[-1].timestamp,
+    )
+    return _Computed(scored, latest, state)
 
 
 def _latest_values(

@@ -27,9 +27,11 @@ created at start for every configured bin; a detector without bins has none.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import math
 import threading
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from importlib import metadata
 
@@ -41,6 +43,7 @@ from prometheus_client.platform_collector import PlatformCollector
 from prometheus_client.process_collector import ProcessCollector
 
 from gearwatch.plugins.detector import Phase
+from gearwatch.server.metrics_text import FamilyLines, compose, family_lines, family_text, headers
 from gearwatch.server.operating_bins import UNKNOWN_BIN
 from gearwatch.server.pipeline import BinnedSlot, DetectorSlot, Scored
 from gearwatch.server.sensor_faults import SensorFault
@@ -172,6 +175,8 @@ class _AssetValues:
     rejected: dict[str, int] = field(default_factory=dict)
     dropped: dict[str, int] = field(default_factory=dict)
     sensor_faults: dict[str, int] = field(default_factory=dict)
+    version: int = 0
+    """Bumped at every change: the rendered lines of an older version are stale."""
 
 
 @dataclass(frozen=True)
@@ -215,6 +220,8 @@ class ResultsBoard:
         self._lock = threading.Lock()
         self._assets: dict[str, _AssetValues] = {}
         self._agents = 0
+        self._lines: dict[str, tuple[int, FamilyLines]] = {}
+        """Each asset's exposition lines and the version they were rendered from."""
 
     def ensure_asset(
         self,
@@ -234,6 +241,7 @@ class ResultsBoard:
         """
         with self._lock:
             entry = self._assets.setdefault(asset, _AssetValues())
+            entry.version += 1
             entry.served = True
             entry.revolutions = revolutions
             if last_timestamp is not None:
@@ -275,6 +283,7 @@ class ResultsBoard:
         bins = [_bin_report(s) for s in slots if isinstance(s, BinnedSlot)]
         with self._lock:
             entry = self._assets.setdefault(asset, _AssetValues())
+            entry.version += 1
             entry.served = True
             entry.revolutions = revolutions
             entry.last_timestamp = last_timestamp
@@ -287,6 +296,7 @@ class ResultsBoard:
                 values.errors = errors
             for report in bins:
                 _take_bins(entry.detectors.setdefault(report.name, _DetectorValues()), report)
+        self._render(asset)  # here, once per change, so a scrape only joins lines
 
     def restore(
         self,
@@ -304,6 +314,7 @@ class ResultsBoard:
         bins = {s.name: _bin_report(s) for s in slots if isinstance(s, BinnedSlot)}
         with self._lock:
             entry = self._assets.setdefault(asset, _AssetValues())
+            entry.version += 1
             for slot in slots:
                 values = entry.detectors.setdefault(slot.name, _DetectorValues())
                 values.learning_progress = slot.learning_progress
@@ -323,18 +334,22 @@ class ResultsBoard:
         """Count one rejected frame of ``asset`` (served or not) for ``reason``."""
         with self._lock:
             entry = self._assets.setdefault(asset, _AssetValues())
+            entry.version += 1
             entry.rejected[reason] = entry.rejected.get(reason, 0) + 1
 
     def drop(self, asset: str, reason: str, frames: int = 1) -> None:
         """Count ``frames`` frames of ``asset`` lost before reaching the server (a gap)."""
         with self._lock:
             entry = self._assets.setdefault(asset, _AssetValues())
+            entry.version += 1
             entry.dropped[reason] = entry.dropped.get(reason, 0) + frames
 
     def sensor_faults(self, asset: str, counts: Mapping[str, int]) -> None:
         """Add one block's revolutions kept from the detectors, per fault kind."""
         with self._lock:
-            faults = self._assets.setdefault(asset, _AssetValues()).sensor_faults
+            entry = self._assets.setdefault(asset, _AssetValues())
+            entry.version += 1
+            faults = entry.sensor_faults
             for kind, count in counts.items():
                 faults[kind] = faults.get(kind, 0) + count
 
@@ -342,6 +357,7 @@ class ResultsBoard:
         """Take ``asset`` off the board: its series disappear from the next scrape."""
         with self._lock:
             self._assets.pop(asset, None)
+            self._lines.pop(asset, None)
 
     def agents(self, delta: int) -> None:
         """Change the count of connected agents by ``delta`` (+1 on connect, -1 on close)."""
@@ -351,19 +367,63 @@ class ResultsBoard:
     def _snapshot(self) -> tuple[dict[str, _AssetValues], int]:
         """A deep copy of the board and the agent count, for one scrape."""
         with self._lock:
-            assets = {
-                name: _AssetValues(
-                    served=e.served,
-                    revolutions=e.revolutions,
-                    last_timestamp=e.last_timestamp,
-                    detectors={d: _copy(v) for d, v in e.detectors.items()},
-                    rejected=dict(e.rejected),
-                    dropped=dict(e.dropped),
-                    sensor_faults=dict(e.sensor_faults),
-                )
-                for name, e in self._assets.items()
-            }
+            assets = {name: _copy_asset(e) for name, e in self._assets.items()}
             return assets, self._agents
+
+    def _render(self, asset: str) -> None:
+        """Render ``asset``'s exposition lines from a copy (outside the lock) and keep them."""
+        with self._lock:
+            entry = self._assets.get(asset)
+            if entry is None:
+                return
+            values = _copy_asset(entry)
+        families = _Families()
+        families.add_asset(asset, values)
+        lines = family_lines(families.all())
+        with self._lock:
+            kept = self._lines.get(asset)
+            if asset in self._assets and (kept is None or kept[0] < values.version):
+                self._lines[asset] = (values.version, lines)
+
+    def text(self, names: frozenset[str] | None = None) -> tuple[str, int, int]:
+        """The exposition of every asset's families (of ``names``), served and agent counts.
+
+        Lines are rendered when an asset changes (`record`); the few assets
+        changed otherwise since (a rejection, a restore) are rendered here.
+        """
+        with self._lock:
+            stale = [
+                name
+                for name, e in self._assets.items()
+                if self._lines.get(name, (-1, None))[0] != e.version
+            ]
+        for name in stale:
+            self._render(name)
+        with self._lock:
+            assets = sorted(self._assets)
+            lines = [self._lines[a][1] for a in assets if a in self._lines]
+            served = sum(1 for e in self._assets.values() if e.served)
+            agents = self._agents
+        return compose(_headers(), lines, names), served, agents
+
+
+def _copy_asset(e: _AssetValues) -> _AssetValues:
+    return _AssetValues(
+        served=e.served,
+        revolutions=e.revolutions,
+        last_timestamp=e.last_timestamp,
+        detectors={d: _copy(v) for d, v in e.detectors.items()},
+        rejected=dict(e.rejected),
+        dropped=dict(e.dropped),
+        sensor_faults=dict(e.sensor_faults),
+        version=e.version,
+    )
+
+
+@functools.cache
+def _headers() -> list[tuple[str, str]]:
+    """Every per-asset family's header, in exposition order (the same for every scrape)."""
+    return headers(_Families().all())
 
 
 def _float_or_nan(value: float | None) -> float:
@@ -540,6 +600,27 @@ class BoardCollector:
     def __init__(self, board: ResultsBoard, version: str) -> None:
         self._board = board
         self._version = version
+        self._skip = threading.local()
+
+    @contextlib.contextmanager
+    def left_out(self) -> Iterator[None]:
+        """Collect nothing in this thread meanwhile (`text` serves the board's part)."""
+        self._skip.on = True
+        try:
+            yield
+        finally:
+            self._skip.on = False
+
+    def text(self, names: frozenset[str] | None = None) -> str:
+        """The board's exposition text (of the families ``names`` only, if given).
+
+        Each asset's lines are rendered once per change (`ResultsBoard.text`).
+        """
+        assets, served, agents = self._board.text(names)
+        server = [
+            f for f in self._server_families(served, agents) if names is None or f.name in names
+        ]
+        return assets + family_text(server)
 
     def describe(self) -> Iterable[Metric]:
         """The families without samples, so registering does not run a scrape."""
@@ -547,6 +628,8 @@ class BoardCollector:
 
     def collect(self) -> Iterable[Metric]:
         """Every family, from one consistent copy of the board."""
+        if getattr(self._skip, "on", False):
+            return []
         assets, agents = self._board._snapshot()
         families = _Families()
         for asset in sorted(assets):

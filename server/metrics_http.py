@@ -24,7 +24,8 @@ from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 from prometheus_client import CollectorRegistry, make_wsgi_app
 
 from gearwatch.server.config import split_host_port
-from gearwatch.server.metrics import VERSION
+from gearwatch.server.metrics import VERSION, BoardCollector
+from gearwatch.server.metrics_text import metrics_app
 from gearwatch.server.tls import TlsServerMixin, with_tls
 
 __all__ = ["MetricsHttpServer", "start_metrics_http"]
@@ -119,6 +120,7 @@ def start_metrics_http(
     *,
     version: str = VERSION,
     tls: ssl.SSLContext | None = None,
+    board: BoardCollector | None = None,
 ) -> tuple[MetricsHttpServer, int]:
     """Serve ``registry`` over HTTP on ``listen`` from a background thread.
 
@@ -132,6 +134,10 @@ def start_metrics_http(
         Shown on the landing page (default: the installed version).
     tls : ssl.SSLContext or None
         Serve HTTPS with it (``gearwatch.server.tls.https_context``); None: plain HTTP.
+    board : BoardCollector or None
+        The results board's collector registered in ``registry``: its part is
+        served from each asset's lines rendered once per change
+        (`gearwatch.server.metrics_text`), not rebuilt at every scrape.
 
     Returns
     -------
@@ -151,7 +157,12 @@ def start_metrics_http(
     server_class = _IPv6WSGIServer if ":" in host else _ThreadingWSGIServer
     if tls is not None:
         server_class = with_tls(server_class, tls)
-    app = _router(make_wsgi_app(registry), version)
+    metrics = (
+        make_wsgi_app(registry)
+        if board is None
+        else metrics_app(registry, board.text, board.left_out)
+    )
+    app = _router(metrics, version)
     httpd = make_server(host, port, app, server_class=server_class, handler_class=_QuietHandler)
     thread = threading.Thread(
         target=httpd.serve_forever,

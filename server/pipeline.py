@@ -85,6 +85,10 @@ class AssetPipeline:
         )
         self.last_faults: FaultReport | None = None
         """The sensor faults of the last block `process` took in (None without a check)."""
+        self.quarantined: frozenset[str] = frozenset()
+        """Detectors `process` skips: they overran a batch's deadline on this asset."""
+        self.running: str | None = None
+        """The detector `process` is feeding now (who hung, if a deadline passes)."""
 
     def _new_slot(self, name: str) -> DetectorSlot:
         spec = next(s for s in self.config.detectors if s.name == name)
@@ -131,6 +135,9 @@ class AssetPipeline:
         codes = self._route(block.shape[0], clean.shape[0], index, first, speed_rpm, load)
         out: list[Scored] = []
         for slot in self.slots if clean.shape[0] else ():
+            if slot.name in self.quarantined:
+                continue
+            self.running = slot.name
             try:
                 if isinstance(slot, BinnedSlot):
                     out.extend(slot.feed_binned(clean, first, index, codes[slot.bins]))
@@ -140,6 +147,7 @@ class AssetPipeline:
                 slot.errors += 1
                 slot.last_error = f"{type(exc).__name__}: {exc}"
                 log.exception("asset %s: detector %s failed", self.asset, slot.name)
+        self.running = None
         self.revolutions += block.shape[0]
         return out
 

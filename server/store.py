@@ -28,8 +28,17 @@ kernel drops the lock when the process dies, so a crash leaves no stale lock.
 Readers (``gearwatch status --state``, tests) open without it: WAL lets them
 read while the server writes.
 
-*Schema.* Version 2 (this one) added the checksum column and the typed state
-record; a version-1 file is refused with what to do (see `SCHEMA_VERSION`).
+*Schema.* Version 2 added the checksum column and the typed state record;
+version 3 (this one) writes long lists of floats packed as binary
+(`gearwatch.server.record_codec`: a tenth of the bytes and of the encoding
+CPU, read back bit for bit). A version-2 file is upgraded on open (its rows
+read as they are); a version-1 file is refused with what to do (see
+`SCHEMA_VERSION`).
+
+*Group commit.* Streams of different assets commit concurrently; `commit`
+puts every record waiting at that moment in one transaction with one fsync
+(`gearwatch.server.group_commit`), and each caller returns only once its own
+record is durable, so the server still acknowledges nothing uncommitted.
 """
 
 from __future__ import annotations
@@ -38,14 +47,32 @@ import hashlib
 import sqlite3
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Protocol, Self
 
-from gearwatch.common.file_lock import ExclusiveFileLock, LockHeldError
+from gearwatch.server.group_commit import GroupCommitter
+from gearwatch.server.record_codec import (
+    EncodedRecord,
+    PartChecksumError,
+    decode_record,
+    encode_record,
+    part_digests,
+)
 from gearwatch.server.state import AssetState, StateRecordError
+from gearwatch.server.store_file import (
+    APPLICATION_ID,
+    COLUMNS,
+    SCHEMA_VERSION,
+    StateFileLock,
+    StoreError,
+    StoreLockedError,
+    check_path,
+    make_parent,
+    open_store_file,
+)
 
 __all__ = [
     "APPLICATION_ID",
@@ -56,34 +83,16 @@ __all__ = [
     "StateStore",
     "StoreError",
     "StoreLockedError",
+    "WriteStats",
     "record_checksum",
 ]
 
-APPLICATION_ID = 0x47574154
-"""``PRAGMA application_id`` of a gearwatch store: ASCII ``GWAT``."""
+_SELECT = ", ".join(COLUMNS)
 
-SCHEMA_VERSION = 2
-"""``PRAGMA user_version`` this code writes; a store with a higher one is refused.
-
-Version 1 stored an untyped state without checksum or detector fingerprints:
-its baselines cannot be verified, so such a file is refused (left untouched)
-with the remedy: move it aside and start on a new file (every asset learns
-anew; agents resend what they still hold).
+_PART_UPSERT = """
+INSERT INTO asset_part (asset, path, body) VALUES (?, ?, ?)
+ON CONFLICT (asset, path) DO UPDATE SET body = excluded.body
 """
-
-_SCHEMA = """
-CREATE TABLE asset_state (
-    asset          TEXT PRIMARY KEY NOT NULL,
-    last_sequence  INTEGER,
-    state          TEXT,
-    sha256         TEXT NOT NULL,
-    revolutions    INTEGER NOT NULL,
-    updated_at     REAL NOT NULL
-)
-"""
-
-_COLUMNS = ("asset", "last_sequence", "state", "sha256", "revolutions", "updated_at")
-_SELECT = ", ".join(_COLUMNS)
 
 # The upsert refuses a sequence number going backwards: that only happens when
 # two streams race for one asset, and letting it through would undo a commit.
@@ -99,16 +108,6 @@ ON CONFLICT (asset) DO UPDATE SET
 WHERE asset_state.last_sequence IS NULL OR excluded.last_sequence >= asset_state.last_sequence
 """
 
-_BUSY_TIMEOUT_MS = 10_000
-
-
-class StoreError(Exception):
-    """The state store cannot be opened, read or written; the message says why."""
-
-
-class StoreLockedError(StoreError):
-    """Another process holds the state file's lock (another server); the message names it."""
-
 
 def record_checksum(
     asset: str, last_sequence: int | None, revolutions: int, text: str | None
@@ -117,43 +116,6 @@ def record_checksum(
     head = f"{asset}\x00{last_sequence}\x00{revolutions}\x00".encode()
     body = b"\x00" if text is None else b"\x01" + text.encode()
     return hashlib.sha256(head + body).hexdigest()
-
-
-class StateFileLock:
-    """The server's one-owner lock on ``PATH.lock`` beside the state file (`ExclusiveFileLock`).
-
-    Parameters
-    ----------
-    path : Path
-        The state file; the lock file is beside it.
-
-    Raises
-    ------
-    StoreError
-        If another process holds it: the message names the file and the holder.
-    """
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.lock_path = path.with_name(path.name + ".lock")
-        self._lock = ExclusiveFileLock(self.lock_path)
-
-    def acquire(self) -> None:
-        """Take the lock or raise `StoreError` naming the holder."""
-        try:
-            self._lock.acquire()
-        except LockHeldError as exc:
-            raise StoreLockedError(
-                f"{self.path} is in use by {exc.holder} (another gearwatch server?)"
-            ) from None
-        except OSError as exc:
-            raise StoreError(
-                f"{self.path}: cannot open the lock file {self.lock_path}: {exc}"
-            ) from exc
-
-    def release(self) -> None:
-        """Drop the lock; idempotent."""
-        self._lock.release()
 
 
 @dataclass(frozen=True)
@@ -186,6 +148,22 @@ class AssetRecord:
     def pipeline_state(self) -> dict[str, Any] | None:
         """The detectors' state in the form `AssetPipeline.save_state` gives (None if forgotten)."""
         return None if self.state is None else self.state.pipeline_state()
+
+
+@dataclass(frozen=True)
+class WriteStats:
+    """What `SqliteStateStore.commit` has written since the store was opened.
+
+    The benchmarks read it to report bytes per asset and batch and records
+    per fsync.
+    """
+
+    transactions: int
+    """Transactions (each one fsync of the WAL)."""
+    records: int
+    """Records committed in them."""
+    state_bytes: int
+    """Bytes of state written in them: rows' text and the parts that changed."""
 
 
 class StateStore(Protocol):
@@ -234,16 +212,37 @@ class StateStore(Protocol):
         ...
 
 
-def _encode_state(asset: str, state: AssetState) -> str:
+def _encode_state(asset: str, state: AssetState) -> EncodedRecord:
     """Compact JSON text of ``state`` (NaN as ``NaN``: learning-phase scores may hold it)."""
     if not isinstance(state, AssetState):
         raise StoreError(f"asset {asset!r}: state must be an AssetState, got {type(state)}")
     if state.asset != asset:
         raise StoreError(f"asset {asset!r}: the state given is of asset {state.asset!r}")
     try:
-        return state.to_json()
+        return encode_record(state)
     except StateRecordError as exc:
         raise StoreError(str(exc)) from exc
+
+
+@dataclass(frozen=True)
+class _Row:
+    """One record as written: the row (asset, sequence, text, sha256, revolutions, time), parts."""
+
+    values: tuple[str, int, str, str, int, float]
+    parts: dict[str, tuple[str, str]]
+
+    @property
+    def asset(self) -> str:
+        return self.values[0]
+
+
+def _row(asset: str, last_sequence: int, state: AssetState, revolutions: int) -> _Row:
+    """The checked, encoded and checksummed row (done before any lock is taken)."""
+    _check_commit_args(asset, last_sequence, revolutions)
+    encoded = _encode_state(asset, state)
+    checksum = record_checksum(asset, last_sequence, revolutions, encoded.text)
+    values = (asset, last_sequence, encoded.text, checksum, revolutions, time.time())
+    return _Row(values, encoded.parts)
 
 
 def _check_commit_args(asset: str, last_sequence: int, revolutions: int) -> None:
@@ -302,118 +301,22 @@ class SqliteStateStore:
     def __init__(self, path: str | Path, *, exclusive: bool = False) -> None:
         self.path = Path(path)
         self._lock = threading.Lock()
+        self._group: GroupCommitter[_Row] = GroupCommitter(self._write_group)
+        self._written_bytes = 0
+        self._stored_parts: dict[str, dict[str, str]] = {}
+        """sha256 by path of each asset's parts on disk, as far as known (exclusive only)."""
         self._file_lock: StateFileLock | None = None
         if exclusive:
-            self._check_path()
-            self._make_parent()
+            check_path(self.path)
+            make_parent(self.path)
             self._file_lock = StateFileLock(self.path)
             self._file_lock.acquire()
         try:
-            self._conn: sqlite3.Connection | None = self._open()
+            self._conn: sqlite3.Connection | None = open_store_file(self.path)
         except BaseException:
             if self._file_lock is not None:
                 self._file_lock.release()
             raise
-
-    # -- opening ---------------------------------------------------------------
-
-    def _check_path(self) -> None:
-        if self.path.exists() and not self.path.is_file():
-            raise StoreError(f"{self.path}: not a regular file")
-
-    def _make_parent(self) -> None:
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise StoreError(f"{self.path}: cannot create its folder: {exc}") from exc
-
-    def _open(self) -> sqlite3.Connection:
-        self._check_path()
-        self._make_parent()
-        try:
-            conn = sqlite3.connect(
-                self.path, isolation_level=None, check_same_thread=False, timeout=10.0
-            )
-        except (OSError, sqlite3.Error) as exc:
-            raise StoreError(f"{self.path}: cannot open the state store: {exc}") from exc
-        try:
-            self._prepare(conn)
-        except BaseException:
-            conn.close()
-            raise
-        return conn
-
-    def _prepare(self, conn: sqlite3.Connection) -> None:
-        """Check (or create) the schema first: nothing is written to a foreign file."""
-        try:
-            if self._is_blank(conn):
-                self._create(conn)
-            self._check_schema(conn)
-            self._check_integrity(conn)
-            mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
-            if str(mode).lower() != "wal":
-                raise StoreError(f"{self.path}: cannot use WAL journal mode (got {mode!r})")
-            conn.execute("PRAGMA synchronous=FULL")
-            conn.execute(f"PRAGMA busy_timeout={_BUSY_TIMEOUT_MS}")
-        except sqlite3.DatabaseError as exc:
-            raise StoreError(
-                f"{self.path}: damaged, or not a gearwatch state store: {exc}. The file was "
-                "left untouched: restore it from a backup, or point the state path at a new file"
-            ) from exc
-
-    @staticmethod
-    def _header(conn: sqlite3.Connection) -> tuple[int, int, list[str]]:
-        app_id = int(conn.execute("PRAGMA application_id").fetchone()[0])
-        version = int(conn.execute("PRAGMA user_version").fetchone()[0])
-        names = [row[0] for row in conn.execute("SELECT name FROM sqlite_master ORDER BY name")]
-        return app_id, version, names
-
-    def _is_blank(self, conn: sqlite3.Connection) -> bool:
-        return self._header(conn) == (0, 0, [])
-
-    def _create(self, conn: sqlite3.Connection) -> None:
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            if self._is_blank(conn):  # another process may have won the race
-                conn.execute(_SCHEMA)
-                conn.execute(f"PRAGMA application_id={APPLICATION_ID}")
-                conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
-
-    def _check_schema(self, conn: sqlite3.Connection) -> None:
-        app_id, version, names = self._header(conn)
-        if app_id != APPLICATION_ID:
-            raise StoreError(
-                f"{self.path}: not a gearwatch state store: an SQLite database of another "
-                f"application (application_id {app_id:#x}, tables {names}); "
-                "it was left untouched: point the state path at a new file"
-            )
-        if version > SCHEMA_VERSION:
-            raise StoreError(
-                f"{self.path}: state store schema version {version} is newer than this "
-                f"gearwatch supports ({SCHEMA_VERSION}): upgrade gearwatch"
-            )
-        columns = tuple(row[1] for row in conn.execute("PRAGMA table_info(asset_state)"))
-        if version == 1:
-            raise StoreError(
-                f"{self.path}: state store schema version 1, written by an earlier gearwatch: "
-                "its records carry no checksum and no detector fingerprints, so its baselines "
-                "cannot be verified. It was left untouched: move it aside and start the server "
-                "on a new file (every asset learns anew; agents resend what they still hold)"
-            )
-        if version < 1 or columns != _COLUMNS:
-            raise StoreError(
-                f"{self.path}: gearwatch state store is damaged: schema version {version}, "
-                f"asset_state columns {list(columns)}"
-            )
-
-    def _check_integrity(self, conn: sqlite3.Connection) -> None:
-        problems = [row[0] for row in conn.execute("PRAGMA quick_check")]
-        if problems != ["ok"]:
-            raise StoreError(f"{self.path}: state store is damaged: {'; '.join(problems[:5])}")
 
     # -- access ----------------------------------------------------------------
 
@@ -421,14 +324,6 @@ class SqliteStateStore:
         if self._conn is None:
             raise StoreError(f"{self.path}: the state store is closed")
         return self._conn
-
-    def _execute(self, sql: str, params: tuple[Any, ...] = ()) -> int:
-        """Run one statement (its own transaction) under the lock; returns the row count."""
-        with self._lock:
-            try:
-                return self._connection().execute(sql, params).rowcount
-            except sqlite3.Error as exc:
-                raise StoreError(f"{self.path}: {exc}") from exc
 
     def _query(self, sql: str, params: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
         """Fetch every row of one query under the lock (a cursor must not outlive it)."""
@@ -438,43 +333,82 @@ class SqliteStateStore:
             except sqlite3.Error as exc:
                 raise StoreError(f"{self.path}: {exc}") from exc
 
-    def _record(self, row: tuple[Any, ...]) -> AssetRecord:
-        """The record of one row, its checksum and its state verified; else `StoreError`."""
+    def _record(
+        self, row: tuple[Any, ...], parts: dict[str, str], digests: dict[str, str]
+    ) -> AssetRecord:
+        """The record of one row and its parts, every checksum and the state verified."""
         asset, last_sequence, text, checksum, revolutions, updated_at = row
         if not isinstance(text, str | None) or not isinstance(revolutions, int):
             raise StoreError(f"{self.path}: asset {asset!r}: stored record is damaged (types)")
         if record_checksum(asset, last_sequence, revolutions, text) != checksum:
-            raise StoreError(
-                f"{self.path}: asset {asset!r}: stored record fails its sha256 checksum: it was "
-                "changed outside gearwatch or damaged on disk, and is not used. Restore the file "
-                f"from a backup, or forget the asset's baseline: gearwatch relearn {asset} "
-                f"--state {self.path}"
-            )
+            raise self._checksum_error(asset, "stored record")
         state = None
         if text is not None:
             try:
-                state = AssetState.from_json(asset, text)
+                state = decode_record(asset, text, parts, digests)
+            except PartChecksumError as exc:
+                raise self._checksum_error(asset, str(exc).split(": ", 1)[-1]) from None
             except StateRecordError as exc:
                 raise StoreError(f"{self.path}: {exc}") from exc
         return AssetRecord(asset, last_sequence, state, revolutions, float(updated_at))
 
+    def _checksum_error(self, asset: str, what: str) -> StoreError:
+        return StoreError(
+            f"{self.path}: asset {asset!r}: {what} fails its sha256 checksum: it was changed "
+            "outside gearwatch or damaged on disk, and is not used. Restore the file from a "
+            f"backup, or forget the asset's baseline: gearwatch relearn {asset} --state "
+            f"{self.path}"
+        )
+
+    def _parts(self, asset: str | None) -> dict[str, dict[str, str]]:
+        """Stored parts by asset and path (of one asset, or of all)."""
+        where, params = ("WHERE asset = ?", (asset,)) if asset is not None else ("", ())
+        out: dict[str, dict[str, str]] = {}
+        for owner, path, body in self._query(
+            f"SELECT asset, path, body FROM asset_part {where}", params
+        ):
+            out.setdefault(owner, {})[path] = body
+        return out
+
     def load(self, asset: str) -> AssetRecord | None:
         """The record of ``asset``, or None if it has none; `StoreError` if it is damaged."""
         rows = self._query(f"SELECT {_SELECT} FROM asset_state WHERE asset = ?", (asset,))
-        return self._record(rows[0]) if rows else None
+        if not rows:
+            return None
+        parts = self._parts(asset).get(asset, {})
+        digests = part_digests(parts)
+        record = self._record(rows[0], parts, digests)
+        self._remember(asset, digests)
+        return record
 
     def load_all(self) -> dict[str, AssetRecord]:
         """Every record, by asset id; `StoreError` naming every damaged one."""
         rows = self._query(f"SELECT {_SELECT} FROM asset_state ORDER BY asset")
+        parts = self._parts(None)
         records, problems = {}, []
         for row in rows:
+            own = parts.get(row[0], {})
+            digests = part_digests(own)
             try:
-                records[row[0]] = self._record(row)
+                records[row[0]] = self._record(row, own, digests)
             except StoreError as exc:
                 problems.append(str(exc))
+            else:
+                self._remember(row[0], digests)
         if problems:
             raise StoreError("; ".join(problems))
         return records
+
+    def _remember(self, asset: str, digests: dict[str, str]) -> None:
+        """Note the parts on disk (sha256 by path), so an unchanged one is not rewritten.
+
+        Only a store holding the file's lock does: without it another
+        process may write the same file, so every part is written each time.
+        """
+        if self._file_lock is None:
+            return
+        with self._lock:
+            self._stored_parts[asset] = digests
 
     def commit(
         self,
@@ -493,17 +427,72 @@ class SqliteStateStore:
             for one asset), or the write fails. The previous record is then
             unchanged.
         """
-        _check_commit_args(asset, last_sequence, revolutions)
-        text = _encode_state(asset, state)
-        checksum = record_checksum(asset, last_sequence, revolutions, text)
-        now = time.time()
-        row = (asset, last_sequence, text, checksum, revolutions, now)
-        if self._execute(_UPSERT, row) == 0:
-            stored = self.load(asset)
-            raise StoreError(
-                f"{self.path}: asset {asset!r}: sequence number {last_sequence} is below the "
-                f"committed {stored.last_sequence if stored else None}: not stored"
+        self._group.submit(_row(asset, last_sequence, state, revolutions))
+
+    def _write_group(self, rows: Sequence[_Row]) -> list[BaseException | None]:
+        """One transaction for ``rows`` (a group commit); each row's own error, if any.
+
+        A row whose sequence number is below the stored one is not written
+        (its caller gets `StoreError`), the others are; an SQLite error
+        rolls the whole group back and fails every row.
+        """
+        errors: list[BaseException | None] = []
+        with self._lock:
+            conn = self._connection()
+            written = self._written_bytes
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+                try:
+                    errors = [self._upsert(conn, row) for row in rows]
+                    conn.execute("COMMIT")
+                except BaseException:
+                    conn.execute("ROLLBACK")
+                    raise
+            except sqlite3.Error as exc:
+                self._written_bytes = written
+                self._stored_parts.clear()  # the rollback may have undone what was known
+                raise StoreError(f"{self.path}: {exc}") from exc
+            self._remember_written(r for r, e in zip(rows, errors, strict=True) if e is None)
+        return errors
+
+    def _remember_written(self, rows: Iterable[_Row]) -> None:
+        """After a commit: the parts on disk are those of the rows just written (under lock)."""
+        if self._file_lock is None:
+            return
+        for row in rows:
+            self._stored_parts[row.asset] = {path: d for path, (_, d) in row.parts.items()}
+
+    def _upsert(self, conn: sqlite3.Connection, row: _Row) -> StoreError | None:
+        """Write one row and its changed parts in the open transaction; its error, if any."""
+        if conn.execute(_UPSERT, row.values).rowcount == 0:
+            stored = conn.execute(
+                "SELECT last_sequence FROM asset_state WHERE asset = ?", (row.asset,)
+            ).fetchone()
+            return StoreError(
+                f"{self.path}: asset {row.asset!r}: sequence number {row.values[1]} is below "
+                f"the committed {None if stored is None else stored[0]}: not stored"
             )
+        known = self._stored_parts.get(row.asset)
+        if known is None:  # what is on disk is not known: write every part
+            conn.execute("DELETE FROM asset_part WHERE asset = ?", (row.asset,))
+            known = {}
+        else:
+            gone = [(row.asset, path) for path in known if path not in row.parts]
+            conn.executemany("DELETE FROM asset_part WHERE asset = ? AND path = ?", gone)
+        changed = [
+            (row.asset, path, body)
+            for path, (body, digest) in row.parts.items()
+            if known.get(path) != digest
+        ]
+        conn.executemany(_PART_UPSERT, changed)
+        self._written_bytes += len(row.values[2]) + sum(len(body) for _, _, body in changed)
+        return None
+
+    def write_stats(self) -> WriteStats:
+        """Transactions, records and state bytes `commit` has written so far."""
+        group = self._group.stats()
+        with self._lock:
+            return WriteStats(group.transactions, group.items, self._written_bytes)
 
     def commit_many(self, records: Iterable[tuple[str, int, AssetState, int]]) -> None:
         """Commit ``(asset, last_sequence, state, revolutions)`` records in one transaction.
@@ -511,64 +500,80 @@ class SqliteStateStore:
         All or none, with one fsync for them all (seeding a fleet, a group
         commit); the checks are those of `commit`.
         """
-        now = time.time()
-        rows = []
-        for asset, last_sequence, state, revolutions in records:
-            _check_commit_args(asset, last_sequence, revolutions)
-            text = _encode_state(asset, state)
-            checksum = record_checksum(asset, last_sequence, revolutions, text)
-            rows.append((asset, last_sequence, text, checksum, revolutions, now))
+        rows = [_row(*record) for record in records]
         with self._lock:
             conn = self._connection()
             try:
                 conn.execute("BEGIN IMMEDIATE")
                 try:
                     for row in rows:
-                        if conn.execute(_UPSERT, row).rowcount == 0:
+                        if self._upsert(conn, row) is not None:
                             raise StoreError(
-                                f"{self.path}: asset {row[0]!r}: sequence number {row[1]} is "
-                                "below the committed one: nothing stored"
+                                f"{self.path}: asset {row.asset!r}: sequence number "
+                                f"{row.values[1]} is below the committed one: nothing stored"
                             )
                     conn.execute("COMMIT")
                 except BaseException:
                     conn.execute("ROLLBACK")
                     raise
-            except sqlite3.Error as exc:
+            except (sqlite3.Error, StoreError) as exc:
+                self._stored_parts.clear()
+                if isinstance(exc, StoreError):
+                    raise
                 raise StoreError(f"{self.path}: {exc}") from exc
+            self._remember_written(rows)
 
     def delete(self, asset: str) -> bool:
-        """Remove the record of ``asset``; False if it had none."""
-        return self._execute("DELETE FROM asset_state WHERE asset = ?", (asset,)) > 0
+        """Remove the record of ``asset`` and its parts; False if it had none."""
+
+        def remove(conn: sqlite3.Connection) -> bool:
+            conn.execute("DELETE FROM asset_part WHERE asset = ?", (asset,))
+            return conn.execute("DELETE FROM asset_state WHERE asset = ?", (asset,)).rowcount > 0
+
+        return self._transaction(asset, remove)
 
     def forget_state(self, asset: str) -> bool:
-        """Drop the pipeline state, keep sequence number and life revolutions.
+        """Drop the pipeline state (and its parts), keep sequence number and life revolutions.
 
         Works on a record that fails its checksum too (it is the remedy the
         error names): the stored position and count are kept as they are.
         """
+
+        def forget(conn: sqlite3.Connection) -> bool:
+            row = conn.execute(
+                "SELECT last_sequence, revolutions FROM asset_state WHERE asset = ?", (asset,)
+            ).fetchone()
+            if row is None:
+                return False
+            checksum = record_checksum(asset, row[0], int(row[1]), None)
+            conn.execute(
+                "UPDATE asset_state SET state = NULL, sha256 = ?, updated_at = ? WHERE asset = ?",
+                (checksum, time.time(), asset),
+            )
+            conn.execute("DELETE FROM asset_part WHERE asset = ?", (asset,))
+            return True
+
+        return self._transaction(asset, forget)
+
+    def _transaction(self, asset: str, work: Callable[[sqlite3.Connection], bool]) -> bool:
+        """Run ``work`` in one transaction on ``asset``'s rows; what is known of its parts goes."""
         with self._lock:
             conn = self._connection()
+            self._stored_parts.pop(asset, None)
             try:
                 conn.execute("BEGIN IMMEDIATE")
                 try:
-                    row = conn.execute(
-                        "SELECT last_sequence, revolutions FROM asset_state WHERE asset = ?",
-                        (asset,),
-                    ).fetchone()
-                    if row is not None:
-                        checksum = record_checksum(asset, row[0], int(row[1]), None)
-                        conn.execute(
-                            "UPDATE asset_state SET state = NULL, sha256 = ?, updated_at = ? "
-                            "WHERE asset = ?",
-                            (checksum, time.time(), asset),
-                        )
+                    done = work(conn)
                     conn.execute("COMMIT")
                 except BaseException:
                     conn.execute("ROLLBACK")
                     raise
             except sqlite3.Error as exc:
                 raise StoreError(f"{self.path}: {exc}") from exc
-        return row is not None
+        if done and self._file_lock is not None:
+            with self._lock:
+                self._stored_parts[asset] = {}
+        return done
 
     def assets(self) -> list[str]:
         """Asset ids with a record, sorted."""

@@ -89,3 +89,17 @@ def test_the_profile_runs_the_server_over_grpc_and_writes_its_listing(tmp_path: 
     assert "top 30 by tottime" in listing
     assert "grpc_service.py" in listing  # the server's own threads were profiled
     assert "Profile of the server" in stdout
+
+
+def test_commit_reports_bytes_per_batch_and_assets_per_fsync(tmp_path: Path) -> None:
+    results, stdout = _run(tmp_path, "commit")
+
+    commit = results["commit"]
+    assert set(commit["pipelines"]) == {"all", "optimal_filter", "noop"}
+    for figures in commit["pipelines"].values():
+        assert figures["records"] == figures["assets"] * figures["batches_per_asset"]
+        assert 1 <= figures["records_per_transaction"] <= figures["assets"]
+        assert _is_number(figures["bytes_per_asset_batch"])
+        assert _is_number(figures["whole_record_bytes"])
+    assert {row["benchmark"][0] for row in results["table"]} == {"6"}
+    assert "kB/asset·batch" in stdout

@@ -39,6 +39,9 @@ KEYS = (
     "token_file",
     "token_sha256",
     "admin",
+    "detector_work",
+    "workers",
+    "deadline_seconds",
     # pipeline
     "learn_revolutions",
     "detectors",
@@ -136,6 +139,7 @@ SECTIONS: dict[str, tuple[str, ...]] = {
     "state": ("path",),
     "tls": ("cert", "key", "client_ca", "ca", "server_name"),
     "auth": ("tokens", "certificates"),
+    "detector_work": ("workers", "deadline_seconds"),
     "default_pipeline": ("learn_revolutions", "detectors", "sensor_faults"),
     "assets": ("gearbox-01", "gb", "0042", "bad id"),
     "sensor_faults": (

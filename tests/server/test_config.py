@@ -230,3 +230,29 @@ def test_split_host_port(text: str, expected: tuple[str, int]) -> None:
 def test_split_host_port_rejects(text: str) -> None:
     with pytest.raises(ValueError):
         split_host_port(text)
+
+
+def test_detector_work_sets_workers_and_the_deadline(tmp_path: Path) -> None:
+    default = load_server_config(_write(tmp_path, "{}\n")).detector_work
+    assert (default.workers, default.deadline_seconds) == (None, 5.0)
+    path = _write(tmp_path, "detector_work: {workers: 3, deadline_seconds: 0.5}\n")
+    work = load_server_config(path).detector_work
+    assert (work.workers, work.deadline_seconds) == (3, 0.5)
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("detector_work: {workers: 0}\n", "detector_work.workers"),
+        ("detector_work: {deadline_seconds: 0}\n", "detector_work.deadline_seconds"),
+        ("detector_work: {deadline_seconds: true}\n", "detector_work.deadline_seconds"),
+        ("detector_work: {timeout: 1}\n", "detector_work"),
+    ],
+)
+def test_a_bad_detector_work_names_the_file_and_the_key(
+    tmp_path: Path, text: str, key: str
+) -> None:
+    path = _write(tmp_path, text)
+    with pytest.raises(ConfigError, match=key) as info:
+        load_server_config(path)
+    assert str(info.value).startswith(str(path))

@@ -28,7 +28,16 @@ PROPERTIES = settings(
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
-SERVER_TOP = ("grpc", "metrics", "state", "default_pipeline", "unknown_assets", "assets", "tls")
+SERVER_TOP = (
+    "grpc",
+    "metrics",
+    "state",
+    "default_pipeline",
+    "unknown_assets",
+    "assets",
+    "tls",
+    "detector_work",
+)
 PIPELINE_TOP = ("learn_revolutions", "detectors", "sensor_faults")
 
 

@@ -8,6 +8,7 @@ against the real server (ingest, store, metrics) with in-process plugins.
 from __future__ import annotations
 
 import threading
+import time
 import types
 import urllib.request
 from collections.abc import Iterator
@@ -26,6 +27,8 @@ from tests.server.test_grpc_service import RawStream, frame
 
 RELEASE = threading.Event()
 ENTERED = threading.Event()
+HUNG = threading.Semaphore(0)
+"""Released once by each call that starts hanging."""
 
 
 class _Hanging(DirectScoreDetector):
@@ -34,6 +37,7 @@ class _Hanging(DirectScoreDetector):
     def score_block(self, block: Block) -> Scores:
         if self.phase.value == "monitoring":
             ENTERED.set()
+            HUNG.release()
             assert RELEASE.wait(30), "never released"
         return block.std(axis=1) + 1.0, {}
 
@@ -128,3 +132,85 @@ def test_a_raising_detector_is_isolated_logged_and_counted(
     with urllib.request.urlopen(f"http://127.0.0.1:{app.metrics_port}/metrics") as response:
         text = response.read().decode()
     assert 'gearwatch_detector_errors_total{asset="broken",detector="raising"} 1.0' in text
+
+
+WORKERS = 2
+DEADLINE = 1.0
+
+
+@pytest.fixture
+def hung_app(tmp_path: Path) -> Iterator[ServerApp]:
+    """A server with 2 detector workers, a 1 s deadline, 2 hanging assets and a healthy one."""
+    config = tmp_path / "server.yaml"
+    hung = "".join(f"  hung-{i}: {{detectors: [hanging, kurtosis]}}\n" for i in range(WORKERS))
+    config.write_text(
+        "grpc: {listen: '127.0.0.1:0'}\nmetrics: {listen: '127.0.0.1:0'}\n"
+        f"state: {{path: '{tmp_path / 'state.sqlite'}'}}\n"
+        "default_pipeline: {learn_revolutions: 2, detectors: [kurtosis]}\n"
+        f"assets:\n{hung}  healthy: {{}}\n"
+    )
+    RELEASE.clear()
+    while HUNG.acquire(blocking=False):
+        pass
+    host = PluginHost(autoload=False, extra_plugins=[PLUGIN])
+    server = ServerApp(
+        load_server_config(config),
+        registry=CollectorRegistry(),
+        host=host,
+        detector_deadline=DEADLINE,
+        detector_workers=WORKERS,
+    )
+    with server:
+        yield server
+    RELEASE.set()
+
+
+def _timed_batch(stream: RawStream, asset: str, first: int) -> tuple[float, list[tuple[str, int]]]:
+    started = time.monotonic()
+    ack = stream.batch(*_frames(asset, first, 2))
+    return time.monotonic() - started, [(p.asset, p.committed_sequence) for p in ack.committed]
+
+
+def test_as_many_hung_assets_as_workers_leave_a_healthy_asset_acknowledged(
+    hung_app: ServerApp, caplog: pytest.LogCaptureFixture
+) -> None:
+    target = f"127.0.0.1:{hung_app.grpc_port}"
+    names = [f"hung-{i}" for i in range(WORKERS)]
+    hung = {name: RawStream(target) for name in names}
+    healthy = RawStream(target)
+    try:
+        healthy.hello("healthy")
+        for name, stream in hung.items():
+            stream.hello(name)
+            assert not stream.batch(*_frames(name, 0, 2)).rejections  # learning: no hang
+        for name, stream in hung.items():  # monitoring: every worker hangs
+            stream.send(
+                ingest_pb2.AgentMessage(batch=ingest_pb2.FrameBatch(frames=_frames(name, 2, 2)))
+            )
+        for _ in names:
+            assert HUNG.acquire(timeout=10), "a hanging detector was never reached"
+
+        waited, committed = _timed_batch(healthy, "healthy", 0)  # queued behind both
+        assert committed == [("healthy", 1)] and waited < DEADLINE + 1.5
+        for name, stream in hung.items():  # acked after one deadline, without the hung detector
+            ack = stream.recv().ack
+            assert [(p.asset, p.committed_sequence) for p in ack.committed] == [(name, 3)]
+
+        for first in (2, 4, 6):  # the hung calls still run, the workers were replaced
+            waited, committed = _timed_batch(healthy, "healthy", first)
+            assert committed == [("healthy", first + 1)] and waited < DEADLINE / 2
+        waited, committed = _timed_batch(hung["hung-0"], "hung-0", 4)
+        assert committed == [("hung-0", 5)] and waited < DEADLINE / 2  # quarantined: skipped
+    finally:
+        RELEASE.set()
+        for stream in (*hung.values(), healthy):
+            stream.close()
+    assert hung_app.ingest is not None
+    status = {a.asset: a for a in hung_app.ingest.status()}
+    kurtosis = next(d for d in status["hung-0"].detectors if d.name == "kurtosis")
+    assert kurtosis.phase == "monitoring"  # the healthy detector of a hung asset carried on
+    assert caplog.text.count("asset hung-0: detector hanging overran") == 1  # logged once
+    with urllib.request.urlopen(f"http://127.0.0.1:{hung_app.metrics_port}/metrics") as response:
+        text = response.read().decode()
+    for name in names:
+        assert f'gearwatch_detector_errors_total{{asset="{name}",detector="hanging"}} 1.0' in text

@@ -19,6 +19,7 @@ from gearwatch.server.store import (
     SqliteStateStore,
     StateStore,
     StoreError,
+    record_checksum,
 )
 
 
@@ -242,3 +243,95 @@ def test_concurrent_commits_from_threads_all_land(store: SqliteStateStore) -> No
         assert record.last_sequence == commits - 1
         assert record.state == _state(commits - 1, record.asset)
         assert record.revolutions == commits
+
+
+def _calibrated(marker: int, asset: str = "a") -> AssetState:
+    """A state with a large value that stays (a part) beside a small one that changes."""
+    return _state(marker, asset, calibration=[0.25] * 2000)
+
+
+def test_an_unchanged_part_is_written_once(tmp_path: Path) -> None:
+    with SqliteStateStore(tmp_path / "state.sqlite", exclusive=True) as store:
+        store.commit("a", 0, _calibrated(0), revolutions=1)
+        first = store.write_stats().state_bytes
+        for sequence in range(1, 6):
+            store.commit("a", sequence, _calibrated(sequence), revolutions=sequence + 1)
+        later = (store.write_stats().state_bytes - first) / 5
+        assert first > 2000 * 4 and later < 500
+        record = store.load("a")
+        assert record is not None and (record.last_sequence, record.state) == (5, _calibrated(5))
+    with SqliteStateStore(tmp_path / "state.sqlite", exclusive=True) as store:
+        assert store.load_all()["a"].state == _calibrated(5)
+        store.commit("a", 6, _state(6), revolutions=7)  # the part is gone from the state
+        assert store.load("a").state == _state(6)  # type: ignore[union-attr]
+        assert store._query("SELECT COUNT(*) FROM asset_part") == [(0,)]
+
+
+def test_forget_and_delete_take_the_parts_with_them(store: SqliteStateStore) -> None:
+    store.commit("a", 0, _calibrated(0), revolutions=1)
+    store.commit("b", 0, _calibrated(0, "b"), revolutions=1)
+    assert store.forget_state("a") and store.delete("b")
+    assert store._query("SELECT COUNT(*) FROM asset_part") == [(0,)]
+    store.commit("a", 1, _calibrated(1), revolutions=2)
+    assert store.load("a").state == _calibrated(1)  # type: ignore[union-attr]
+
+
+def test_a_changed_part_is_refused_naming_the_asset(tmp_path: Path) -> None:
+    path = tmp_path / "state.sqlite"
+    with SqliteStateStore(path) as store:
+        store.commit("a", 0, _calibrated(0), revolutions=1)
+    with sqlite3.connect(path) as conn:
+        conn.execute("UPDATE asset_part SET body = replace(body, 'A', 'B')")
+    conn.close()
+    with SqliteStateStore(path) as store, pytest.raises(StoreError, match=r"'a'.*sha256"):
+        store.load("a")
+
+
+def test_a_version_2_file_is_upgraded_and_its_rows_read(tmp_path: Path) -> None:
+    path = tmp_path / "state.sqlite"
+    with SqliteStateStore(path) as store:
+        store.commit("a", 3, _calibrated(3), revolutions=4)
+    with sqlite3.connect(path) as conn:  # what gearwatch with schema 2 wrote: plain JSON rows
+        text = _calibrated(3).to_json()
+        conn.execute(
+            "UPDATE asset_state SET state = ?, sha256 = ?",
+            (text, record_checksum("a", 3, 4, text)),
+        )
+        conn.execute("DROP TABLE asset_part")
+        conn.execute("PRAGMA user_version=2")
+    conn.close()
+    with SqliteStateStore(path) as store:
+        assert store.load("a").state == _calibrated(3)  # type: ignore[union-attr]
+        store.commit("a", 4, _calibrated(4), revolutions=5)
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 3
+    conn.close()
+
+
+def test_concurrent_commits_are_grouped_and_a_refused_one_does_not_fail_the_rest(
+    tmp_path: Path,
+) -> None:
+    with SqliteStateStore(tmp_path / "state.sqlite", exclusive=True) as store:
+        store.commit("late", 10, _state(10, "late"), revolutions=11)
+        start = threading.Barrier(9)
+        outcome: dict[str, str] = {}
+
+        def commit(asset: str, sequence: int) -> None:
+            start.wait()
+            try:
+                for step in range(10):
+                    store.commit(asset, sequence + step, _state(step, asset), step + 1)
+                outcome[asset] = "ok"
+            except StoreError as exc:
+                outcome[asset] = str(exc)
+
+        assets = [(f"gb-{i}", 0) for i in range(8)] + [("late", 0)]
+        threads = [threading.Thread(target=commit, args=a) for a in assets]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        stats = store.write_stats()
+    assert all(outcome[f"gb-{i}"] == "ok" for i in range(8))
+    assert "below the committed 10" in outcome["late"]
+    assert stats.records == 1 + 8 * 10 + 1 and stats.transactions < stats.records
