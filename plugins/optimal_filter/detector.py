@@ -8,6 +8,11 @@ which the threshold policy fits S_d (by default the paper's max · f_m).
 Monitoring filters each block with the filter state carried over, so
 successive blocks form one continuous signal.
 
+The state keeps the AR model, the filter memory and the filter's design
+(converged gain and transfer function) with the version of its derivation,
+so a restart does not solve the DARE again for every asset; a design that
+does not belong to the model is recomputed (`.design_cache`).
+
 With ``relative=True`` the score is σ_r² divided by the variance of the same
 revolution's signal: a slow change of gain (a warming lubricant, a re-mounted
 sensor) scales both alike and cancels, while a fault adds residual energy the
@@ -25,8 +30,18 @@ from numpy.typing import NDArray
 
 from gearwatch.plugins.base import Scores, ThresholdedDetector
 from gearwatch.plugins.detector import Block, StateError
+from gearwatch.plugins.optimal_filter.design_cache import (
+    DesignInputs,
+    design_state,
+    stored_design,
+)
 from gearwatch.plugins.optimal_filter.identification import ARModel, identify_ar
-from gearwatch.plugins.optimal_filter.kalman import SteadyStateResidualFilter, companion_form
+from gearwatch.plugins.optimal_filter.kalman import (
+    ResidualFilterDesign,
+    SteadyStateResidualFilter,
+    companion_form,
+    design_residual_filter,
+)
 from gearwatch.plugins.state_codec import decode_array, decode_vector, encode_array
 
 __all__ = ["OptimalFilterDetector"]
@@ -115,16 +130,33 @@ class OptimalFilterDetector(ThresholdedDetector):
             score = np.where(signal_variance > 0, residual_variance / signal_variance, 0.0)
         return score, {"residual_variance": residual_variance}
 
-    def _install(self, model: ARModel, zi: NDArray[np.float64]) -> None:
+    def _design_inputs(self, model: ARModel) -> DesignInputs:
+        """The AR model and R, as configured now: what the filter design derives from."""
         noise = self.measurement_noise
         if noise is None:
             noise = self.measurement_noise_ratio * model.sigma_v2
+        return DesignInputs(model.a, model.sigma_v2, float(noise))
+
+    def _install(
+        self,
+        model: ARModel,
+        zi: NDArray[np.float64],
+        design: ResidualFilterDesign | None = None,
+    ) -> None:
+        """Build the filter for ``model`` from ``design`` (checked to fit it) or a new design."""
+        if design is None:
+            inputs = self._design_inputs(model)
+            design = design_residual_filter(
+                companion_form(
+                    inputs.ar_coefficients, inputs.innovation_variance, inputs.measurement_noise
+                )
+            )
         self.model_ = model
-        self._filter = SteadyStateResidualFilter(companion_form(model.a, model.sigma_v2, noise))
+        self._filter = SteadyStateResidualFilter(design)
         self._filter.zi = zi.copy()
 
     def model_state(self) -> dict[str, Any]:
-        """The AR model and the filter memory, or the learning buffer mid-learning."""
+        """The AR model, filter memory and filter design, or the learning buffer mid-learning."""
         if self.model_ is None or self._filter is None:
             learning = (
                 np.concatenate(self._learning)
@@ -138,10 +170,16 @@ class OptimalFilterDetector(ThresholdedDetector):
             "innovation_variance": self.model_.sigma_v2,
             "mean": self.model_.mean,
             "filter_state": self._filter.zi.tolist(),
+            "design": design_state(self._filter.design, self._design_inputs(self.model_)),
         }
 
     def restore_model(self, state: Mapping[str, Any]) -> None:
-        """Restore `model_state` output; an AR order other than the configured one is refused."""
+        """Restore `model_state` output; an AR order other than the configured one is refused.
+
+        The saved filter design is reused if it belongs to this model and
+        derivation version, and recomputed otherwise (also for states saved
+        before designs were kept).
+        """
         model = state
         if "learning" in model:
             learning = decode_array(model["learning"])
@@ -162,4 +200,4 @@ class OptimalFilterDetector(ThresholdedDetector):
         except (KeyError, TypeError, ValueError) as exc:
             raise StateError(f"optimal_filter: model state is incomplete: {exc}") from exc
         self._learning = []
-        self._install(ar, zi)
+        self._install(ar, zi, stored_design(model.get("design"), self._design_inputs(ar)))

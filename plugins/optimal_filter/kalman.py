@@ -17,6 +17,12 @@ per-sample recursion with the time-varying gain: the reference. Once the gain
 has converged, the residual r(k) = y(k) − C x̂(k) is a fixed linear filter of y;
 `SteadyStateResidualFilter` runs that filter with `scipy.signal.lfilter` and
 carries its state from one block to the next, which is what the detector uses.
+
+Designing that filter (`design_residual_filter`: the DARE for the converged
+gain, then the transfer function) is the costly step, milliseconds against
+microseconds for everything else a restart does; the design is therefore
+saved with the detector and reused when `DESIGN_VERSION` and its inputs are
+unchanged (`gearwatch.plugins.optimal_filter.design_cache`).
 """
 
 from __future__ import annotations
@@ -29,12 +35,24 @@ import scipy.signal
 from numpy.typing import NDArray
 
 __all__ = [
+    "DESIGN_VERSION",
+    "ResidualFilterDesign",
     "StateSpace",
     "SteadyStateResidualFilter",
     "companion_form",
+    "design_residual_filter",
     "exact_residuals",
     "steady_state_gain",
 ]
+
+DESIGN_VERSION = 1
+"""Version of the derivation AR model → (K, b, a): `companion_form`, `steady_state_gain`
+and `design_residual_filter`.
+
+A saved design is reused only under the version it was derived with, so bump
+this whenever any of the three changes what it computes (even in the last
+bit): every saved design is then recomputed from its model on restore.
+"""
 
 
 @dataclass(frozen=True)
@@ -117,23 +135,65 @@ def steady_state_gain(ss: StateSpace) -> NDArray[np.float64]:
     return np.asarray(P @ c / (c @ P @ c + ss.R), dtype=np.float64)
 
 
+@dataclass(frozen=True)
+class ResidualFilterDesign:
+    """The converged filter derived from a `StateSpace`: what is costly to recompute.
+
+    Attributes
+    ----------
+    gain : ndarray, shape (n,)
+        The converged Kalman gain K.
+    numerator, denominator : ndarray, shape (n + 1,)
+        The residual filter r = (b / a) y, ``denominator[0] == 1``.
+    """
+
+    gain: NDArray[np.float64]
+    numerator: NDArray[np.float64]
+    denominator: NDArray[np.float64]
+
+
+def design_residual_filter(ss: StateSpace) -> ResidualFilterDesign:
+    """The converged gain K and the transfer function y → r it makes of the residual.
+
+    With the gain fixed at K, x̂(k) = F x̂(k−1) + K y(k) with F = (I − KC)A,
+    and r(k) = (1 − CK) y(k) − CF x̂(k−1): an IIR filter of order n.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> design = design_residual_filter(companion_form(np.array([-1.5, 0.8]), 1.0, 0.1))
+    >>> design.numerator.shape, design.denominator.shape, float(design.denominator[0])
+    ((3,), (3,), 1.0)
+    """
+    gain = steady_state_gain(ss)
+    n = ss.A.shape[0]
+    F = (np.eye(n) - np.outer(gain, ss.C[0])) @ ss.A
+    b, a = scipy.signal.ss2tf(F, gain[:, None], -ss.C @ F, np.array([[1.0 - ss.C[0] @ gain]]))
+    return ResidualFilterDesign(
+        gain=gain,
+        numerator=np.asarray(b[0], dtype=np.float64),
+        denominator=np.asarray(a, dtype=np.float64),
+    )
+
+
 class SteadyStateResidualFilter:
     """The converged Kalman filter as a linear filter y → r, with its state carried.
 
-    With the gain fixed at K, x̂(k) = F x̂(k−1) + K y(k) with F = (I − KC)A,
-    and r(k) = (1 − CK) y(k) − CF x̂(k−1): an IIR filter of order n, run by
-    `scipy.signal.lfilter` in direct form II transposed. ``zi`` is its state
+    Built from a `StateSpace` it designs itself (`design_residual_filter`);
+    built from a `ResidualFilterDesign` it uses that design as given, which
+    is how a restored detector skips the DARE. The filter runs in
+    `scipy.signal.lfilter`'s direct form II transposed. ``zi`` is its state
     between blocks, saved with the detector so a restart continues seamlessly.
     """
 
-    def __init__(self, ss: StateSpace) -> None:
-        gain = steady_state_gain(ss)
-        n = ss.A.shape[0]
-        F = (np.eye(n) - np.outer(gain, ss.C[0])) @ ss.A
-        b, a = scipy.signal.ss2tf(F, gain[:, None], -ss.C @ F, np.array([[1.0 - ss.C[0] @ gain]]))
-        self.b: NDArray[np.float64] = np.asarray(b[0], dtype=np.float64)
-        self.a: NDArray[np.float64] = np.asarray(a, dtype=np.float64)
-        self.gain = gain
+    def __init__(self, source: StateSpace | ResidualFilterDesign) -> None:
+        design = (
+            source if isinstance(source, ResidualFilterDesign) else design_residual_filter(source)
+        )
+        self.design = design
+        self.b: NDArray[np.float64] = design.numerator
+        self.a: NDArray[np.float64] = design.denominator
+        self.gain = design.gain
         self.zi: NDArray[np.float64] = np.zeros(max(len(self.a), len(self.b)) - 1)
 
     def __call__(self, y: NDArray[np.float64]) -> NDArray[np.float64]:

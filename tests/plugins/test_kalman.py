@@ -5,10 +5,12 @@ import pytest
 from scipy.signal import lfilter
 
 from gearwatch.plugins.optimal_filter import (
+    ResidualFilterDesign,
     SteadyStateResidualFilter,
     companion_form,
     exact_residuals,
     identify_ar,
+    steady_state_gain,
 )
 
 
@@ -63,3 +65,18 @@ def test_residual_is_near_white_on_the_identified_process() -> None:
     lag1 = np.corrcoef(r[1:], r[:-1])[0, 1]
     assert abs(lag1) < 0.05
     assert r.var() < 0.05 * y.var()
+
+
+def test_a_filter_from_a_saved_design_is_the_filter_designed_afresh(
+    signal_and_model: tuple[np.ndarray, object],
+) -> None:
+    y, ss = signal_and_model
+    designed = SteadyStateResidualFilter(ss)  # type: ignore[arg-type]
+    design = designed.design
+    saved = ResidualFilterDesign(
+        gain=np.array(design.gain.tolist()),
+        numerator=np.array(design.numerator.tolist()),
+        denominator=np.array(design.denominator.tolist()),
+    )
+    np.testing.assert_array_equal(SteadyStateResidualFilter(saved)(y), designed(y))
+    np.testing.assert_array_equal(design.gain, steady_state_gain(ss))  # type: ignore[arg-type]
