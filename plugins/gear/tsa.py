@@ -8,8 +8,14 @@ O(p) cost per revolution from a running sum over a ring buffer of the last N
 revolutions.
 
 State is the ring (``window · samples_per_rev`` floats: 16 × 1200 is 19 200
-floats, about 150 kB in memory and some 400 kB as JSON), the running sum and the
+floats, about 150 kB in memory and some 100 kB packed), the running sum and the
 count of revolutions seen.
+
+A stream that needs the TSA only every ``step ≥ window`` revolutions (the
+indicator streams in monitoring) needs no ring: the windows it averages do not
+overlap, so `BlockAverager` keeps one partial sum of the revolutions since the
+start of the next window, one vector instead of ``window``. `computation_points`
+says where both compute, counted from the first revolution.
 """
 
 from __future__ import annotations
@@ -22,7 +28,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["SynchronousAverager", "pack_array", "unpack_array"]
+__all__ = [
+    "BlockAverager",
+    "SynchronousAverager",
+    "computation_points",
+    "pack_array",
+    "unpack_array",
+]
 
 
 def pack_array(array: NDArray[np.float64]) -> dict[str, Any]:
@@ -55,6 +67,42 @@ def unpack_array(packed: Any) -> NDArray[np.float64]:
         return np.frombuffer(data, dtype=dtype).reshape(shape).astype(np.float64)
     except (KeyError, TypeError, ValueError, binascii.Error) as exc:
         raise ValueError(f"packed array is malformed: {exc}") from None
+
+
+def computation_points(first: int, rows: int, *, window: int, step: int) -> NDArray[np.bool_]:
+    """Which of ``rows`` revolutions, the first of them number ``first`` (1-based), are computed.
+
+    A stream computes on the TSA when the window is first full and every
+    ``step`` revolutions after: at counts c ≥ ``window`` with
+    (c − ``window``) mod ``step`` = 0. Counted from the first revolution, so
+    how the stream is cut into blocks does not move them.
+
+    Examples
+    --------
+    >>> computation_points(3, 5, window=4, step=2).tolist()
+    [False, True, False, True, False]
+    """
+    counts = np.arange(first, first + rows)
+    due: NDArray[np.bool_] = (counts >= window) & ((counts - window) % step == 0)
+    return due
+
+
+def _check_positive(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1; got {value!r}")
+
+
+def _checked_rows(block: ArrayLike, samples_per_rev: int) -> NDArray[np.float64]:
+    """``block`` as float64 revolutions; `ValueError` before anything is added if it is bad."""
+    rows = np.asarray(block, dtype=np.float64)
+    if rows.ndim != 2 or rows.shape[1] != samples_per_rev:
+        raise ValueError(
+            f"block must have shape (n_revs, {samples_per_rev}); got {np.shape(block)}"
+        )
+    if not np.isfinite(rows).all():
+        bad = int(np.flatnonzero(~np.isfinite(rows).all(axis=1))[0])
+        raise ValueError(f"block row {bad} holds NaN or infinity; no revolution was added")
+    return rows
 
 
 class SynchronousAverager:
@@ -92,9 +140,8 @@ class SynchronousAverager:
     """
 
     def __init__(self, *, window: int, samples_per_rev: int) -> None:
-        for name, value in (("window", window), ("samples_per_rev", samples_per_rev)):
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1; got {value!r}")
+        _check_positive("window", window)
+        _check_positive("samples_per_rev", samples_per_rev)
         self.window = int(window)
         self.samples_per_rev = int(samples_per_rev)
         self._ring = np.zeros((self.window, self.samples_per_rev))
@@ -122,6 +169,28 @@ class SynchronousAverager:
         self._sum.fill(0.0)
         self._seen = 0
 
+    def last(self, revolutions: int) -> NDArray[np.float64]:
+        """The last ``revolutions`` revolutions taken in, oldest first (a copy).
+
+        What a `BlockAverager` taking over the stream needs: the revolutions
+        the next window already holds. At most `count` (the ring holds no
+        more); `ValueError` otherwise.
+
+        Examples
+        --------
+        >>> avg = SynchronousAverager(window=2, samples_per_rev=1)
+        >>> _ = avg.update(np.array([[1.0], [2.0], [3.0]]))
+        >>> avg.last(2).ravel().tolist()
+        [2.0, 3.0]
+        """
+        if isinstance(revolutions, bool) or not isinstance(revolutions, int | np.integer):
+            raise ValueError(f"revolutions must be an integer; got {revolutions!r}")
+        if not 0 <= revolutions <= self.count:
+            raise ValueError(f"revolutions must be in [0, {self.count}]; got {revolutions}")
+        slots = np.arange(self._seen - revolutions, self._seen) % self.window
+        held: NDArray[np.float64] = self._ring[slots]
+        return held
+
     def update(self, block: ArrayLike) -> NDArray[np.float64]:
         """Add revolutions; return the TSA ending at each of them.
 
@@ -142,14 +211,7 @@ class SynchronousAverager:
             If the block is not 2-D with ``samples_per_rev`` columns or holds
             NaN or infinity; the state is then unchanged.
         """
-        rows = np.asarray(block, dtype=np.float64)
-        if rows.ndim != 2 or rows.shape[1] != self.samples_per_rev:
-            raise ValueError(
-                f"block must have shape (n_revs, {self.samples_per_rev}); got {np.shape(block)}"
-            )
-        if not np.isfinite(rows).all():
-            bad = int(np.flatnonzero(~np.isfinite(rows).all(axis=1))[0])
-            raise ValueError(f"block row {bad} holds NaN or infinity; no revolution was added")
+        rows = _checked_rows(block, self.samples_per_rev)
         out = np.empty_like(rows)
         start = 0
         while start < len(rows):
@@ -234,4 +296,182 @@ class SynchronousAverager:
         averager._ring[:] = ring
         averager._sum[:] = total
         averager._seen = seen
+        return averager
+
+
+class BlockAverager:
+    """The TSA of ``window`` revolutions every ``step ≥ window``, from one partial sum.
+
+    The TSA is wanted only at the computation points (`computation_points`).
+    With ``step ≥ window`` the window ending at one point starts after the
+    previous point, so each revolution is needed at most once, by the next
+    point, and only if it lies within ``window`` revolutions of it. The sum of
+    those taken in so far (`count` of them) replaces `SynchronousAverager`'s
+    ring: the state is one vector rather than ``window``, and none at all
+    while the sum is empty (at a point, and between windows when
+    ``step > window``).
+
+    Each window's sum starts from zero and adds its revolutions one at a time,
+    oldest first: the order `SynchronousAverager` sums its ring in when it
+    recomputes its running sum, which it does exactly at the points when
+    ``step`` is a multiple of ``window``. There (the default, step = window)
+    the TSAs are bit for bit the sliding averager's; at other steps they agree
+    to rounding (about 1e-16 relative). How the stream is cut changes nothing.
+
+    Parameters
+    ----------
+    window : int
+        Revolutions averaged, N ≥ 1.
+    step : int
+        Revolutions between computation points, ≥ ``window``.
+    samples_per_rev : int
+        Samples in one revolution, p ≥ 1.
+
+    Examples
+    --------
+    >>> avg = BlockAverager(window=2, step=3, samples_per_rev=2)
+    >>> tsa, computed = avg.update(np.arange(12.0).reshape(6, 2))
+    >>> computed.tolist()
+    [False, True, False, False, True, False]
+    >>> tsa.tolist()
+    [[1.0, 2.0], [7.0, 8.0]]
+    >>> avg.seen, avg.count
+    (6, 0)
+    """
+
+    def __init__(self, *, window: int, step: int, samples_per_rev: int) -> None:
+        _check_positive("window", window)
+        _check_positive("step", step)
+        _check_positive("samples_per_rev", samples_per_rev)
+        if step < window:
+            raise ValueError(
+                f"step={step} is below window={window}: the windows would overlap, which "
+                "needs the sliding SynchronousAverager"
+            )
+        self.window, self.step = int(window), int(step)
+        self.samples_per_rev = int(samples_per_rev)
+        self._sum = np.zeros(self.samples_per_rev)
+        self._seen = 0
+
+    @classmethod
+    def following(cls, averager: SynchronousAverager, *, step: int) -> BlockAverager:
+        """A block averager that continues ``averager``'s stream from its next revolution.
+
+        Its partial sum is made of the revolutions at the end of the ring
+        that the next window holds (fewer than ``window``), added as they
+        would have been one at a time, so the TSAs from here on are those a
+        block averager fed from the first revolution gives.
+        """
+        block = cls(window=averager.window, step=step, samples_per_rev=averager.samples_per_rev)
+        block._seen = averager.seen
+        for row in averager.last(block.count):
+            np.add(block._sum, row, out=block._sum)
+        return block
+
+    @property
+    def seen(self) -> int:
+        """Revolutions seen since the start of the stream (the sliding averager's included)."""
+        return self._seen
+
+    @property
+    def count(self) -> int:
+        """Revolutions in the partial sum: those seen that the next point's window holds.
+
+        A function of `seen` alone, so the state need not (and cannot
+        contradict it to) say it.
+        """
+        following = self._seen + 1
+        if following <= self.window:
+            upcoming = self.window
+        else:
+            upcoming = self.window + -(-(following - self.window) // self.step) * self.step
+        return max(0, self._seen - (upcoming - self.window))
+
+    def update(self, block: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """Add revolutions; return the TSA at each computation point among them, and where.
+
+        Parameters
+        ----------
+        block : array_like, shape (n_revs, samples_per_rev)
+            New revolutions, oldest first.
+
+        Returns
+        -------
+        tsa : ndarray, shape (points, samples_per_rev)
+            The mean of the ``window`` revolutions ending at each point, in order.
+        computed : ndarray of bool, shape (n_revs,)
+            Which revolutions are points (`computation_points`).
+
+        Raises
+        ------
+        ValueError
+            As `SynchronousAverager.update`; the state is then unchanged.
+        """
+        rows = _checked_rows(block, self.samples_per_rev)
+        w, first = self.window, self._seen + 1
+        computed = computation_points(first, len(rows), window=w, step=self.step)
+        counts = np.arange(first, first + len(rows))
+        # (w - c) mod step is how far revolution c is from the next point at or after it
+        wanted = (w - counts) % self.step < w
+        out = np.empty((int(computed.sum()), self.samples_per_rev))
+        done = 0
+        for i in np.flatnonzero(wanted):
+            np.add(self._sum, rows[i], out=self._sum)
+            if computed[i]:
+                np.multiply(self._sum, 1.0 / w, out=out[done])
+                done += 1
+                self._sum.fill(0.0)
+        self._seen += len(rows)
+        return out, computed
+
+    def state_dict(self) -> dict[str, Any]:
+        """The state as plain JSON-able Python: ints and the packed partial sum.
+
+        ``sum`` is ``None`` while it is empty (it is then zero), so between
+        windows, and after a point, the state holds no array at all.
+        """
+        return {
+            "window": self.window,
+            "step": self.step,
+            "samples_per_rev": self.samples_per_rev,
+            "seen": self._seen,
+            "sum": pack_array(self._sum) if self.count else None,
+        }
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, Any]) -> BlockAverager:
+        """Rebuild a block averager from :meth:`state_dict` output.
+
+        Raises
+        ------
+        ValueError
+            If a key is missing, ``seen`` is not a count, or ``sum`` is absent
+            with revolutions pending (present without), of the wrong shape or
+            not finite.
+        """
+        try:
+            averager = cls(
+                window=state["window"],
+                step=state["step"],
+                samples_per_rev=state["samples_per_rev"],
+            )
+            seen, packed = state["seen"], state["sum"]
+        except KeyError as missing:
+            raise ValueError(f"block averager state lacks key {missing}") from None
+        if isinstance(seen, bool) or not isinstance(seen, int) or seen < 0:
+            raise ValueError(f"state 'seen' must be an integer >= 0; got {seen!r}")
+        averager._seen = seen
+        if (packed is None) != (averager.count == 0):
+            raise ValueError(
+                f"state 'sum' is {'missing' if packed is None else 'present'} with "
+                f"{averager.count} revolutions pending"
+            )
+        if packed is not None:
+            total = unpack_array(packed)
+            if total.shape != averager._sum.shape or not np.isfinite(total).all():
+                raise ValueError(
+                    f"state 'sum' has shape {total.shape} or non-finite values; expected "
+                    f"{averager._sum.shape} finite"
+                )
+            averager._sum[:] = total
         return averager

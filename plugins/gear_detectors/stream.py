@@ -1,15 +1,28 @@
-"""The streaming front end every gear detector shares: sliding TSA, hop, indicator values.
+"""The streaming front end every gear detector shares: the TSA, hop, indicator values.
 
-`IndicatorStream` keeps a `~gearwatch.plugins.gear.SynchronousAverager` over
-the last ``window`` revolutions and, every ``hop`` revolutions once the window
-is full, transforms the current TSA (`~gearwatch.plugins.gear.gear_signals`)
-and computes the named indicators on it. The revolutions in between repeat
-the last computed values: the TSA moves by 1/``window`` of its content per
-revolution, so a value per revolution would mostly restate the previous one,
-and the transform (≈ 0.1–0.2 ms for one 1,200-sample TSA) is what the
-per-revolution budget cannot afford. The computation points are counted from
-the first revolution, so how the stream is cut into blocks changes nothing.
-Revolutions before the window is full get NaN.
+`IndicatorStream` averages the last ``window`` revolutions and, every ``hop``
+revolutions once the window is full, transforms the TSA
+(`~gearwatch.plugins.gear.gear_signals`) and computes the named indicators on
+it. The revolutions in between repeat the last computed values: the TSA moves
+by 1/``window`` of its content per revolution, so a value per revolution
+would mostly restate the previous one, and the transform (≈ 0.1–0.2 ms for
+one 1,200-sample TSA) is what the per-revolution budget cannot afford. The
+computation points are counted from the first revolution, so how the stream
+is cut into blocks changes nothing. Revolutions before the window is full get
+NaN.
+
+**Two averagers.** Learning computes at every revolution (``hop=1``), on a
+sliding TSA: a `~gearwatch.plugins.gear.SynchronousAverager` and its ring of
+the last ``window`` revolutions. Monitoring with ``hop ≥ window`` (the
+default, 16 and 16) averages windows that do not overlap, and a ring whose
+content changes every revolution would be persisted with every batch
+(≈ 100 kB per asset at 16 × 1,200 samples) for nothing: at the first update
+with a step ≥ ``window`` the stream hands over to a
+`~gearwatch.plugins.gear.tsa.BlockAverager` (one partial sum, its state at
+most one vector) and keeps it. The values are those of the sliding TSA (bit
+for bit when the step is a multiple of ``window``, to rounding otherwise).
+There is no way back: a stream in monitoring never learns again (relearning
+builds a new detector), and a smaller step afterwards is refused.
 
 The indicators it knows (`INDICATORS`), all from `gearwatch.plugins.gear`:
 
@@ -34,7 +47,8 @@ alone, so the residual and difference signals are the TSA without them (and
 still hold the mesh harmonics).
 
 `IndicatorStream.evidence` gives what a vibration analyst reads when a
-detector on the stream alarms: the current TSA, its residual and difference
+detector on the stream alarms: the TSA (the current one while sliding, that of
+the last computation point once in blocks), its residual and difference
 signals, the order spectrum and the orders it was cut at, and the last values.
 It is computed only when asked (the server asks for flagged revolutions, rate
 limited: `gearwatch.server.evidence`), never per revolution.
@@ -61,7 +75,12 @@ from gearwatch.plugins.gear import (
     rms,
     sideband_level_factor,
 )
-from gearwatch.plugins.gear.tsa import unpack_array
+from gearwatch.plugins.gear.tsa import (
+    BlockAverager,
+    computation_points,
+    pack_array,
+    unpack_array,
+)
 
 __all__ = [
     "INDICATORS",
@@ -137,7 +156,10 @@ def check_stream_params(
 
 
 class IndicatorStream:
-    """Sliding TSA of ``window`` revolutions and the named indicators every ``hop``.
+    """TSA of ``window`` revolutions and the named indicators every ``hop``.
+
+    Sliding while updated with a step below ``window``, in blocks from the
+    first update with a step at or above it (see the module docstring).
 
     Parameters
     ----------
@@ -186,15 +208,25 @@ class IndicatorStream:
             )
         self.window, self.hop, self.teeth = window, hop, teeth
         self.shaft_harmonics, self.sidebands = shaft_harmonics, sidebands
-        self._averager: SynchronousAverager | None = None
-        self._tsa: NDArray[np.float64] | None = None  # the TSA after the last revolution
+        self._averager: SynchronousAverager | None = None  # while sliding
+        self._block: BlockAverager | None = None  # from the first step >= window on
+        # the evidence TSA: after the last revolution while sliding, at the last point in blocks
+        self._tsa: NDArray[np.float64] | None = None
+        self._tsa_revolutions = 0  # how many revolutions self._tsa averages
         self._last = np.full(len(self.names), np.nan)
         self._wanted = frozenset(self.names)
 
     @property
     def seen(self) -> int:
         """Revolutions taken in so far."""
+        if self._block is not None:
+            return self._block.seen
         return 0 if self._averager is None else self._averager.seen
+
+    @property
+    def in_blocks(self) -> bool:
+        """Whether the stream has handed over to the block averager (for good)."""
+        return self._block is not None
 
     def update(
         self, block: NDArray[np.float64], *, hop: int | None = None
@@ -202,22 +234,69 @@ class IndicatorStream:
         """Take in revolutions; return each indicator per revolution and where it was computed.
 
         ``hop`` overrides the configured hop for this call (learning computes
-        at every revolution). Values are NaN until the window is full.
+        at every revolution). Values are NaN until the window is full. The
+        first call with a step ≥ ``window`` hands the stream over to the block
+        averager; a step below ``window`` after that raises `ValueError`.
         """
+        step = self.hop if hop is None else hop
+        if self._block is None and step < self.window:
+            tsa, computed = self._slide(block, step)
+        else:
+            tsa, computed = self._average_blocks(block, step)
+        return self._values(tsa, computed)
+
+    def _slide(
+        self, block: NDArray[np.float64], step: int
+    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """The sliding TSA at the computation points among ``block``'s rows, and where they are."""
         rows, p = block.shape
         if self._averager is None:
             self._averager = SynchronousAverager(window=self.window, samples_per_rev=p)
-        step = self.hop if hop is None else hop
         first = self._averager.seen + 1  # 1-based count of the block's first revolution
         tsa = self._averager.update(block)
-        self._tsa = tsa[-1].copy()
-        counts = np.arange(first, first + rows)
-        computed = (counts >= self.window) & ((counts - self.window) % step == 0)
+        if rows:
+            self._tsa, self._tsa_revolutions = tsa[-1].copy(), self._averager.count
+        computed = computation_points(first, rows, window=self.window, step=step)
+        return tsa[computed], computed
+
+    def _average_blocks(
+        self, block: NDArray[np.float64], step: int
+    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """As `_slide`, from the block averager; the first call hands the stream over to it.
+
+        The hand-over is kept only once the block is in, so a refused block
+        leaves the stream as it was, sliding.
+        """
+        averager = self._block
+        if averager is None:
+            averager = self._hand_over(step, block.shape[1])
+        elif step != averager.step:
+            raise ValueError(
+                f"the stream computes every {averager.step} revolutions from one partial sum "
+                f"and keeps no ring to compute every {step} (learning again takes a new detector)"
+            )
+        tsa, computed = averager.update(block)
+        self._block, self._averager = averager, None
+        if tsa.shape[0]:
+            self._tsa, self._tsa_revolutions = tsa[-1].copy(), self.window
+        return tsa, computed
+
+    def _hand_over(self, step: int, samples_per_rev: int) -> BlockAverager:
+        """A block averager continuing the sliding one (or starting the stream, if none)."""
+        if self._averager is None:
+            return BlockAverager(window=self.window, step=step, samples_per_rev=samples_per_rev)
+        return BlockAverager.following(self._averager, step=step)
+
+    def _values(
+        self, tsa: NDArray[np.float64], computed: NDArray[np.bool_]
+    ) -> tuple[dict[str, NDArray[np.float64]], NDArray[np.bool_]]:
+        """Each indicator per revolution: computed on ``tsa`` where ``computed``, else carried."""
+        rows = computed.shape[0]
         out = np.empty((rows, len(self.names)))
         before = self._last
         where = np.flatnonzero(computed)
         if where.size:
-            out[where] = self.compute(tsa[where])
+            out[where] = self.compute(tsa)
             self._last = out[where[-1]].copy()
         # every other row repeats the last value computed before it (in this block or earlier)
         last_index = np.maximum.accumulate(np.where(computed, np.arange(rows), -1))
@@ -274,12 +353,16 @@ class IndicatorStream:
         return {n: float(v) for n, v in zip(self.names, self._last, strict=True)}
 
     def evidence(self) -> dict[str, Any] | None:
-        """The current TSA, its signals and order spectrum, the orders named, the last values.
+        """The TSA, its signals and order spectrum, the orders named, the last values.
 
-        ``None`` before the first revolution. One `gear_signals` transform of
-        the current TSA (≈ 0.2 ms at 1,200 samples), so call it for a flagged
-        revolution, not for every one. Keys (numpy arrays are one value per
-        sample or order):
+        The TSA is the current one while the stream slides. In blocks it is
+        the TSA of the last computation point: the one the indicator values
+        (``indicators``) were computed on, and the only one the stream keeps
+        (until that point, the sliding TSA it was handed over with).
+        ``None`` before the first revolution (in blocks from the start: before
+        the first point). One `gear_signals` transform of the TSA (≈ 0.2 ms at
+        1,200 samples), so call it for a flagged revolution, not for every
+        one. Keys (numpy arrays are one value per sample or order):
 
         ``kind``
             ``"tsa"``: the layout `gearwatch inspect` plots.
@@ -289,7 +372,7 @@ class IndicatorStream:
             ``[i·d, (i+1)·d) / p`` revolutions.
         ``window``, ``hop``, ``revolutions_averaged``
             The TSA's window, the computation hop, and how many revolutions
-            the current TSA averages (``window`` once full).
+            the TSA averages (``window`` once full).
         ``teeth``, ``shaft_harmonics``, ``sidebands``
             The configuration the signals were cut with.
         ``tsa``, ``residual``, ``difference``
@@ -320,7 +403,7 @@ class IndicatorStream:
             "decimation": step,
             "window": self.window,
             "hop": self.hop,
-            "revolutions_averaged": min(self.seen, self.window),
+            "revolutions_averaged": self._tsa_revolutions,
             "teeth": self.teeth,
             "shaft_harmonics": self.shaft_harmonics,
             "sidebands": self.sidebands,
@@ -335,29 +418,81 @@ class IndicatorStream:
         }
 
     def state_dict(self) -> dict[str, Any]:
-        """The averager and the last computed values (NaN as null), JSON-compatible."""
+        """The averager, the evidence TSA in blocks, the last values (NaN as null), JSON-compatible.
+
+        Sliding: ``averager`` (its ring), ``block`` null. In blocks:
+        ``averager`` null and ``block`` the block averager (``averager``: a
+        partial sum at most), the evidence TSA (``tsa``, packed) and how many
+        revolutions it averages: some 13 kB at 1,200 samples, where the ring
+        is 100 kB. A state from before blocks has no ``block`` key and
+        restores sliding.
+        """
+        block = None
+        if self._block is not None:
+            block = {
+                "averager": self._block.state_dict(),
+                "tsa": None if self._tsa is None else pack_array(self._tsa),
+                "tsa_revolutions": self._tsa_revolutions,
+            }
         return {
             "averager": None if self._averager is None else self._averager.state_dict(),
+            "block": block,
             "last": [float(v) if np.isfinite(v) else None for v in self._last],
         }
 
     def restore(self, state: Mapping[str, Any]) -> None:
         """Restore `state_dict` output; raises `StateError` if it does not fit."""
         try:
-            averager = state["averager"]
             last = [np.nan if v is None else float(v) for v in state["last"]]
-            restored = None if averager is None else SynchronousAverager.from_state(averager)
-        except (KeyError, TypeError, ValueError) as exc:
+            block = state.get("block")  # absent from states saved before blocks
+            if block is None:
+                averaging = self._sliding_state(state["averager"])
+            else:
+                averaging = self._block_state(block)
+        except StateError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise StateError(f"indicator stream state is incomplete: {exc}") from exc
         if len(last) != len(self.names):
             raise StateError(
                 f"indicator stream state holds {len(last)} values, expected {len(self.names)}"
             )
-        if restored is not None and restored.window != self.window:
-            raise StateError(f"averager window {restored.window}, configured {self.window}")
-        self._averager = restored
-        self._tsa = None if restored is None or not restored.seen else _current_tsa(averager)
+        self._averager, self._block, self._tsa, self._tsa_revolutions = averaging
         self._last = np.array(last, dtype=np.float64)
+
+    def _sliding_state(self, averager: Any) -> _Averaging:
+        """The sliding averager of a state, and the TSA it stands at."""
+        if averager is None:
+            return None, None, None, 0
+        restored = SynchronousAverager.from_state(averager)
+        if restored.window != self.window:
+            raise StateError(f"averager window {restored.window}, configured {self.window}")
+        if not restored.seen:
+            return restored, None, None, 0
+        return restored, None, _current_tsa(averager), restored.count
+
+    def _block_state(self, block: Mapping[str, Any]) -> _Averaging:
+        """The block averager of a state, the evidence TSA and how many revolutions it averages."""
+        restored = BlockAverager.from_state(block["averager"])
+        if restored.window != self.window:
+            raise StateError(f"block averager window {restored.window}, configured {self.window}")
+        if block["tsa"] is None:
+            return None, restored, None, 0
+        tsa = unpack_array(block["tsa"])
+        revolutions = block["tsa_revolutions"]
+        if tsa.shape != (restored.samples_per_rev,) or not np.isfinite(tsa).all():
+            raise StateError(f"evidence TSA of shape {tsa.shape} or not finite")
+        if type(revolutions) is not int or not 1 <= revolutions <= self.window:
+            raise StateError(
+                f"tsa_revolutions {revolutions!r} is not an integer in [1, {self.window}]"
+            )
+        return None, restored, tsa, revolutions
+
+
+_Averaging = tuple[
+    SynchronousAverager | None, BlockAverager | None, NDArray[np.float64] | None, int
+]
+"""What a stream averages with: sliding or in blocks, the evidence TSA and its revolution count."""
 
 
 def _current_tsa(state: Mapping[str, Any]) -> NDArray[np.float64]:

@@ -213,7 +213,12 @@ def test_the_evidence_tsa_is_the_averagers(make: Any) -> None:
     detector.finish_learning()
     for block in (data[60:67], data[67:100]):
         detector.score(block)
-    expected = averager.update(data)[-1]
+    # In monitoring (hop = window = 16) the stream averages in blocks and keeps only the TSA of
+    # its last computation point, the one the indicator values were computed on: revolution 96
+    # (points at 16, 32, ...), not the sliding TSA at revolution 100. It is bit for bit the
+    # sliding averager's TSA there, as the step is a multiple of the window.
+    last_point = detector.window + (100 - detector.window) // detector.hop * detector.hop
+    expected = averager.update(data[:last_point])[-1]
     evidence = detector.evidence()
     np.testing.assert_array_equal(evidence["tsa"], expected)
     assert evidence["kind"] == "tsa" and evidence["revolutions_averaged"] == detector.window

@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 from scipy import stats
 
 from gearwatch.plugins.gear import SynchronousAverager
-from gearwatch.plugins.gear.tsa import unpack_array
+from gearwatch.plugins.gear.tsa import BlockAverager, computation_points, unpack_array
 
 
 def direct_tsa(rows: NDArray[np.float64], window: int) -> NDArray[np.float64]:
@@ -186,3 +186,146 @@ def test_a_state_of_the_wrong_shape_or_missing_a_key_is_refused() -> None:
         SynchronousAverager.from_state({**state, "ring": [[0.0] * 3]})
     with pytest.raises(ValueError, match="'seen'"):
         SynchronousAverager.from_state({**state, "seen": -1})
+
+
+# -- the last revolutions, and the block averager -------------------------------------------
+
+
+@pytest.mark.parametrize(("window", "seen"), [(1, 1), (4, 2), (4, 4), (4, 11), (5, 23)])
+def test_last_gives_the_latest_revolutions_oldest_first(window: int, seen: int) -> None:
+    rows = np.random.default_rng(seen).normal(size=(seen, 3))
+    averager = SynchronousAverager(window=window, samples_per_rev=3)
+    averager.update(rows)
+    for r in range(averager.count + 1):
+        np.testing.assert_array_equal(averager.last(r), rows[seen - r :])
+    with pytest.raises(ValueError, match="revolutions must be in"):
+        averager.last(averager.count + 1)
+
+
+def sliding_at_points(
+    rows: NDArray[np.float64], window: int, step: int
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """The sliding averager's TSA at the computation points: what the block averager replaces."""
+    computed = computation_points(1, len(rows), window=window, step=step)
+    tsa = SynchronousAverager(window=window, samples_per_rev=rows.shape[1]).update(rows)
+    return tsa[computed], computed
+
+
+@pytest.mark.parametrize(("window", "step"), [(1, 1), (1, 3), (4, 4), (4, 8), (16, 16), (5, 15)])
+def test_blocks_are_the_sliding_tsa_bit_for_bit_when_the_step_is_a_multiple(
+    window: int, step: int
+) -> None:
+    rows = np.random.default_rng(step).normal(size=(101, 7)).astype(np.float32).astype(float)
+    expected, where = sliding_at_points(rows, window, step)
+    tsa, computed = BlockAverager(window=window, step=step, samples_per_rev=7).update(rows)
+    np.testing.assert_array_equal(computed, where)
+    np.testing.assert_array_equal(tsa, expected)
+
+
+@pytest.mark.parametrize(("window", "step"), [(4, 5), (4, 7), (16, 17), (3, 100)])
+def test_blocks_are_the_sliding_tsa_to_rounding_at_any_step(window: int, step: int) -> None:
+    rows = np.random.default_rng(step).normal(3.0, size=(230, 7))
+    expected, where = sliding_at_points(rows, window, step)
+    tsa, computed = BlockAverager(window=window, step=step, samples_per_rev=7).update(rows)
+    np.testing.assert_array_equal(computed, where)
+    np.testing.assert_allclose(tsa, expected, rtol=1e-13)
+    np.testing.assert_allclose(tsa, direct_tsa(rows, window)[where], rtol=1e-13)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    window=st.integers(1, 6),
+    extra=st.integers(0, 5),
+    sizes=st.lists(st.integers(0, 9), min_size=1, max_size=12),
+)
+def test_blocks_do_not_depend_on_how_the_stream_is_cut(
+    window: int, extra: int, sizes: list[int]
+) -> None:
+    rows = np.random.default_rng(len(sizes)).normal(size=(sum(sizes), 4))
+    step = window + extra
+    whole, where = BlockAverager(window=window, step=step, samples_per_rev=4).update(rows)
+    averager = BlockAverager(window=window, step=step, samples_per_rev=4)
+    parts = [averager.update(c) for c in split(rows, sizes)] or [(np.empty((0, 4)), [])]
+    np.testing.assert_array_equal(np.vstack([t for t, _ in parts]), whole)
+    np.testing.assert_array_equal(np.concatenate([c for _, c in parts]), where)
+
+
+@pytest.mark.parametrize(("window", "step"), [(4, 4), (4, 6), (1, 2), (16, 16)])
+@pytest.mark.parametrize("seen", [0, 1, 3, 4, 5, 9, 16, 30, 33])
+def test_following_a_sliding_averager_is_a_block_averager_from_the_start(
+    window: int, step: int, seen: int
+) -> None:
+    rows = np.random.default_rng(seen).normal(size=(seen + 40, 5))
+    sliding = SynchronousAverager(window=window, samples_per_rev=5)
+    sliding.update(rows[:seen])
+    handed = BlockAverager.following(sliding, step=step)
+    through = BlockAverager(window=window, step=step, samples_per_rev=5)
+    through.update(rows[:seen])
+    assert handed.state_dict() == through.state_dict() and handed.seen == seen
+    np.testing.assert_array_equal(handed.update(rows[seen:])[0], through.update(rows[seen:])[0])
+
+
+@pytest.mark.parametrize("cut", range(0, 26))
+def test_a_block_state_round_trips_through_json_at_every_revolution(cut: int) -> None:
+    rows = np.random.default_rng(cut).normal(size=(40, 6))
+    through = BlockAverager(window=4, step=6, samples_per_rev=6)
+    expected, _ = through.update(rows)
+    first = BlockAverager(window=4, step=6, samples_per_rev=6)
+    before, _ = first.update(rows[:cut])
+    state = json.loads(json.dumps(first.state_dict()))
+    assert (state["sum"] is None) == (first.count == 0)
+    restored = BlockAverager.from_state(state)
+    assert restored.state_dict() == first.state_dict() and restored.count == first.count
+    after, _ = restored.update(rows[cut:])
+    np.testing.assert_array_equal(np.vstack([before, after]), expected)
+    assert restored.state_dict() == through.state_dict()
+
+
+def test_the_partial_sum_counts_only_the_revolutions_the_next_window_holds() -> None:
+    averager = BlockAverager(window=3, step=5, samples_per_rev=1)
+    counts = []
+    for _ in range(14):
+        averager.update(np.ones((1, 1)))
+        counts.append(averager.count)
+    # points at 3, 8, 13: windows 1-3, 6-8, 11-13
+    assert counts == [1, 2, 0, 0, 0, 1, 2, 0, 0, 0, 1, 2, 0, 0]
+
+
+def test_a_block_state_holds_no_array_between_windows() -> None:
+    averager = BlockAverager(window=16, step=16, samples_per_rev=1200)
+    averager.update(np.ones((32, 1200)))
+    assert averager.state_dict()["sum"] is None
+    averager.update(np.ones((5, 1200)))
+    assert averager.state_dict()["sum"]["shape"] == [1200]
+
+
+def test_a_step_below_the_window_is_refused() -> None:
+    with pytest.raises(ValueError, match="windows would overlap"):
+        BlockAverager(window=4, step=3, samples_per_rev=2)
+
+
+def test_a_bad_block_is_refused_by_the_block_averager_and_leaves_it_alone() -> None:
+    averager = BlockAverager(window=2, step=2, samples_per_rev=3)
+    averager.update(np.ones((1, 3)))
+    before = averager.state_dict()
+    with pytest.raises(ValueError, match="NaN or infinity"):
+        averager.update(np.array([[1.0, np.nan, 0.0]]))
+    with pytest.raises(ValueError, match="shape"):
+        averager.update(np.ones((1, 4)))
+    assert averager.state_dict() == before
+
+
+def test_a_bad_block_state_is_refused() -> None:
+    averager = BlockAverager(window=2, step=3, samples_per_rev=3)
+    averager.update(np.ones((4, 3)))
+    state = averager.state_dict()
+    with pytest.raises(ValueError, match="lacks key"):
+        BlockAverager.from_state({k: v for k, v in state.items() if k != "step"})
+    with pytest.raises(ValueError, match="missing with 1 revolutions pending"):
+        BlockAverager.from_state({**state, "sum": None})
+    with pytest.raises(ValueError, match="present with 0"):
+        BlockAverager.from_state({**state, "seen": 5})
+    with pytest.raises(ValueError, match="shape"):
+        BlockAverager.from_state({**state, "sum": [1.0, 2.0]})
+    with pytest.raises(ValueError, match="'seen'"):
+        BlockAverager.from_state({**state, "seen": -1})
