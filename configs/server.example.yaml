@@ -24,6 +24,9 @@ grpc:
   # Largest message accepted or sent, in bytes (at least 1024). 16 MiB holds
   # a batch of 16 revolutions of 262,144 float32 samples.
   max_message_bytes: 16777216
+  # Seconds a new stream may take to send its Hello before it is ended
+  # (DEADLINE_EXCEEDED) and its slot freed; 0.1 to 3600.
+  hello_timeout_seconds: 10.0
 
 # The Prometheus endpoint: /metrics, and a landing page at /.
 metrics:
@@ -145,3 +148,11 @@ assets:
         plugin: optimal_filter
         params: {relative: true}
   gearbox-03:
+
+# Detector work runs on a bounded pool; a detector that overruns its deadline
+# on a batch is quarantined for that asset (logged once, counted in
+# gearwatch_detector_errors_total) and the batch is acknowledged without it.
+# workers: null is one per CPU core.
+detector_work:
+  workers: null
+  deadline_seconds: 5.0

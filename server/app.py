@@ -1,7 +1,9 @@
 """The server process: state store, metrics endpoint, ingest and gRPC, started and stopped together.
 
-Start order follows the data: the store first (a damaged state file must stop
-the server before it accepts a frame), then the metrics endpoint, the ingest
+Start order follows the data: every configured pipeline is built once first
+(a bad detector parameter must stop the server naming the file, asset and
+detector, not end every stream later), then the store (a damaged state file
+must stop the server before it accepts a frame), then the metrics endpoint, the ingest
 that restores every asset's baseline, and last the gRPC port. Stop order is
 the reverse, after health turns NOT_SERVING and open batches are committed.
 """
@@ -11,6 +13,8 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+from collections.abc import Iterator
+from dataclasses import replace
 from types import FrameType
 
 import grpc
@@ -18,19 +22,57 @@ from grpc_health.v1 import health
 from prometheus_client import CollectorRegistry
 
 from gearwatch.server.auth import AuthInterceptor
-from gearwatch.server.config import ServerConfig, split_host_port
+from gearwatch.server.config import ConfigError, ServerConfig, UnknownAssets, split_host_port
 from gearwatch.server.detector_runner import DetectorRunner
 from gearwatch.server.grpc_service import build_grpc_server, shutdown
 from gearwatch.server.ingest import Ingest
 from gearwatch.server.metrics import ServerMetrics
 from gearwatch.server.metrics_http import MetricsHttpServer, start_metrics_http
-from gearwatch.server.plugin_host import PluginHost
+from gearwatch.server.pipeline import AssetPipeline
+from gearwatch.server.pipeline_config import DEFAULT_PIPELINE, PipelineConfig
+from gearwatch.server.plugin_host import PluginError, PluginHost
 from gearwatch.server.store import SqliteStateStore
 from gearwatch.server.tls import grpc_server_credentials, https_context
 
-__all__ = ["ServerApp", "serve_until_signalled"]
+__all__ = ["ServerApp", "check_pipelines", "serve_until_signalled"]
 
 log = logging.getLogger(__name__)
+
+
+def _pipelines(config: ServerConfig) -> Iterator[tuple[str, PipelineConfig]]:
+    """Each configured pipeline with the key it came from.
+
+    The default pipeline counts when it serves unlisted assets or the file
+    gave one; the built-in default of a server that refuses unlisted assets
+    never runs, so a host without its plugins may still serve the listed ones.
+    """
+    if config.unknown_assets is UnknownAssets.ACCEPT or config.default_pipeline != DEFAULT_PIPELINE:
+        yield "default_pipeline", config.default_pipeline
+    for asset, pipeline in config.assets.items():
+        yield f"assets.{asset}", pipeline
+
+
+def check_pipelines(config: ServerConfig, host: PluginHost) -> None:
+    """Build every configured detector once; `ConfigError` naming file, asset and detector.
+
+    A detector's parameters are checked when it is built, which the server
+    otherwise does when an asset's stream opens: a bad value would let the
+    server start and then end every stream INTERNAL. Identical pipelines (the
+    assets that take the default) are built once.
+    """
+    source = config.source or "(defaults)"
+    checked: list[PipelineConfig] = []
+    for where, pipeline in _pipelines(config):
+        if pipeline in checked:
+            continue
+        checked.append(pipeline)
+        for spec in pipeline.detectors:
+            try:
+                AssetPipeline(where, replace(pipeline, detectors=(spec,)), host)
+            except (PluginError, ValueError) as exc:
+                raise ConfigError(
+                    f"{source}: {where}: detector {spec.name!r} (plugin {spec.plugin!r}): {exc}"
+                ) from exc
 
 
 class ServerApp:
@@ -78,6 +120,8 @@ class ServerApp:
 
     def start(self) -> ServerApp:
         """Open the store, restore the assets, and start serving; returns ``self``."""
+        host = self._host or PluginHost()
+        check_pipelines(self.config, host)
         self._store = SqliteStateStore(self.config.state.path, exclusive=True)
         try:
             metrics = ServerMetrics(self._registry)
@@ -93,7 +137,7 @@ class ServerApp:
                 self.config,
                 self._store,
                 metrics,
-                self._host or PluginHost(),
+                host,
                 runner=DetectorRunner(self._workers),
                 deadline=self._deadline,
             )
@@ -107,6 +151,7 @@ class ServerApp:
                 max_message_bytes=grpc_config.max_message_bytes,
                 credentials=None if tls is None else grpc_server_credentials(tls),
                 interceptors=() if auth is None else (AuthInterceptor(auth),),
+                hello_timeout=grpc_config.hello_timeout_seconds,
             )
             self._grpc.start()
         except BaseException:

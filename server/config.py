@@ -76,13 +76,16 @@ class GrpcConfig:
     ``max_workers`` bounds the threads serving RPCs (each open agent stream
     holds one); ``max_streams`` bounds concurrent agent streams (None: all
     workers but the few kept for health and admin calls);
-    ``max_message_bytes`` bounds one message in either direction.
+    ``max_message_bytes`` bounds one message in either direction;
+    ``hello_timeout_seconds`` is how long a new stream may take to send its
+    Hello (it holds a stream slot meanwhile) before it is ended.
     """
 
     listen: str = DEFAULT_GRPC_LISTEN
     max_workers: int = 64
     max_streams: int | None = None
     max_message_bytes: int = 16 * 1024 * 1024
+    hello_timeout_seconds: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -174,6 +177,14 @@ def _int(value: Any, where: str, low: int, high: int = _MAX_INT32) -> int:
     return value
 
 
+def _seconds(value: Any, where: str, low: float, high: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not low <= value <= high:
+        raise ConfigError(
+            f"{where}: expected a number of seconds from {low:g} to {high:g}, got {value!r}"
+        )
+    return float(value)
+
+
 def _section(data: Any, where: str, keys: set[str]) -> Mapping[str, Any]:
     """A mapping with only ``keys`` (an absent or empty section is an empty mapping)."""
     if data is None:
@@ -200,7 +211,11 @@ def _path(value: Any, where: str, base: Path) -> Path:
 
 
 def _grpc(data: Any, where: str) -> GrpcConfig:
-    section = _section(data, where, {"listen", "max_workers", "max_streams", "max_message_bytes"})
+    section = _section(
+        data,
+        where,
+        {"listen", "max_workers", "max_streams", "max_message_bytes", "hello_timeout_seconds"},
+    )
     default = GrpcConfig()
     workers = _int(
         section.get("max_workers", default.max_workers), f"{where}.max_workers", _UNARY_RESERVE + 1
@@ -214,6 +229,12 @@ def _grpc(data: Any, where: str) -> GrpcConfig:
         max_workers=workers,
         max_streams=streams,
         max_message_bytes=_int(message_bytes, f"{where}.max_message_bytes", 1024),
+        hello_timeout_seconds=_seconds(
+            section.get("hello_timeout_seconds", default.hello_timeout_seconds),
+            f"{where}.hello_timeout_seconds",
+            0.1,
+            3600,
+        ),
     )
 
 
@@ -224,16 +245,8 @@ def _detector_work(data: Any, where: str) -> DetectorWorkConfig:
     if workers is not None:
         workers = _int(workers, f"{where}.workers", 1, 1024)
     deadline = section.get("deadline_seconds", default.deadline_seconds)
-    if (
-        isinstance(deadline, bool)
-        or not isinstance(deadline, int | float)
-        or not 0.01 <= deadline <= 3600
-    ):
-        raise ConfigError(
-            f"{where}.deadline_seconds: expected a number of seconds from 0.01 to 3600, "
-            f"got {deadline!r}"
-        )
-    return DetectorWorkConfig(workers=workers, deadline_seconds=float(deadline))
+    deadline = _seconds(deadline, f"{where}.deadline_seconds", 0.01, 3600)
+    return DetectorWorkConfig(workers=workers, deadline_seconds=deadline)
 
 
 def _metrics(data: Any, where: str, base: Path) -> MetricsConfig:

@@ -2,7 +2,8 @@
 
 Every frame is checked before it can touch detector state: its byte count, its
 revolution length against the asset's established one, every sample finite,
-its sequence number above the last one seen or committed (and storable), its
+its sequence number above the last one seen or committed (storable, and at
+most `MAX_SEQUENCE_JUMP` above it), its
 timestamp neither before 2000 nor ahead of the server's clock by more than the
 agent-silent alert's window, its speed, if given, positive, and its load, if
 given, finite (a NaN load is ``NON_FINITE``, like a NaN speed). A frame that
@@ -51,9 +52,11 @@ __all__ = [
     "ASSET_METADATA_KEY",
     "EARLIEST_TIMESTAMP_NS",
     "MAX_CLOCK_AHEAD_SECONDS",
+    "MAX_FIRST_SEQUENCE",
     "MAX_HELLO_ASSETS",
     "MAX_SAMPLES_PER_REV",
     "MAX_SEQUENCE",
+    "MAX_SEQUENCE_JUMP",
     "MAX_SPEED_RPM",
     "MIN_SAMPLES_PER_REV",
     "PROTOCOL_VERSION",
@@ -69,6 +72,7 @@ __all__ = [
     "decode_frame",
     "decode_samples",
     "parse_hello",
+    "sequence_problem",
 ]
 
 PROTOCOL_VERSION = int(ingest_pb2.PROTOCOL_VERSION_1)
@@ -82,6 +86,22 @@ MAX_CLOCK_AHEAD_SECONDS = 300.0
 
 A timestamp further ahead would hold ``gearwatch_last_revolution_timestamp_seconds``
 in the future and hide the asset's silence from that alert for as long.
+"""
+
+MAX_SEQUENCE_JUMP = 2**32
+"""How far above an asset's last position (seen or committed) a frame or gap may land.
+
+Without a bound one frame or gap at 2**63 - 1 would leave the asset no number
+to go on with (every later frame ``sequence_out_of_range``). 2**32 is 1,360
+years of revolutions at 100 a second: no buffer outage loses that many.
+"""
+
+MAX_FIRST_SEQUENCE = 2**62
+"""The highest first position of an asset the server has no position for.
+
+Not 0 plus `MAX_SEQUENCE_JUMP`: an agent that outlived the server's state file
+goes on with its own numbers. Half the range is left above it, which takes
+2**30 frames of maximum jumps to use up.
 """
 
 MAX_SPEED_RPM = 1e6
@@ -262,13 +282,37 @@ def _excerpt(text: str) -> str:
     return repr(text) if len(text) <= 64 else f"{text[:64]!r}... ({len(text)} characters)"
 
 
-def _header_problem(frame: ingest_pb2.Frame, now: float) -> tuple[RejectReason, str] | None:
-    """The range checks of sequence, timestamp and speed, or None if they pass."""
-    if frame.sequence > MAX_SEQUENCE:
+def sequence_problem(sequence: int, last: int | None) -> str | None:
+    """Why ``sequence`` may not follow an asset's last position ``last``, or None if it may.
+
+    Only the range: the number must be storable and no further above ``last``
+    than `MAX_SEQUENCE_JUMP` (`MAX_FIRST_SEQUENCE` when there is no ``last``),
+    so no agent can push an asset to the top of the range. Frames and gaps
+    share it (`gearwatch.server.gaps`).
+    """
+    if sequence > MAX_SEQUENCE:
+        return f"sequence {sequence} is above {MAX_SEQUENCE}"
+    if last is None:
+        if sequence > MAX_FIRST_SEQUENCE:
+            return (
+                f"sequence {sequence} is above {MAX_FIRST_SEQUENCE}, the highest first "
+                "position of an asset"
+            )
+    elif sequence - last > MAX_SEQUENCE_JUMP:
         return (
-            RejectReason.SEQUENCE_OUT_OF_RANGE,
-            f"sequence {frame.sequence} is above {MAX_SEQUENCE}",
+            f"sequence {sequence} is more than {MAX_SEQUENCE_JUMP} above the asset's "
+            f"position {last}"
         )
+    return None
+
+
+def _header_problem(
+    frame: ingest_pb2.Frame, now: float, last_sequence: int | None
+) -> tuple[RejectReason, str] | None:
+    """The range checks of sequence, timestamp and speed, or None if they pass."""
+    out_of_range = sequence_problem(frame.sequence, last_sequence)
+    if out_of_range is not None:
+        return RejectReason.SEQUENCE_OUT_OF_RANGE, out_of_range
     stamp = frame.timestamp_unix_nano
     if stamp < EARLIEST_TIMESTAMP_NS:
         return (
@@ -362,7 +406,7 @@ def decode_frame(
         speed = frame.speed_rpm
         if not math.isfinite(speed):
             return reject(RejectReason.NON_FINITE, f"speed_rpm is {speed}")
-    problem = _header_problem(frame, time.time() if now is None else now)
+    problem = _header_problem(frame, time.time() if now is None else now, last_sequence)
     if problem is not None:
         return reject(*problem)
     load: float | None = None

@@ -10,7 +10,8 @@ the gap's last number as the asset's position. That makes a resent gap (after
 a reconnect) count nothing, and lets the frames after it through.
 
 A malformed gap (an asset the stream does not serve, ``first`` above
-``last``, an unknown reason) ends the stream ``INVALID_ARGUMENT``: unlike a
+``last``, an unknown reason, a ``last`` above ``2**63 - 1`` or further above
+the asset's position than ``MAX_SEQUENCE_JUMP``) ends the stream ``INVALID_ARGUMENT``: unlike a
 bad frame it cannot be skipped, since it would move the committed position.
 """
 
@@ -18,10 +19,10 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, MutableMapping
 
-from gearwatch.server.frames import FrameSink, ProtocolError, StreamValidator
+from gearwatch.server.frames import FrameSink, ProtocolError, StreamValidator, sequence_problem
 from gearwatch.v1 import ingest_pb2
 
-__all__ = ["GAP_REASONS", "apply_gaps", "gap_reason"]
+__all__ = ["GAP_REASONS", "apply_gaps", "check_gap_range", "gap_reason"]
 
 GAP_REASONS = {
     value.number: value.name.lower()
@@ -46,6 +47,21 @@ def gap_reason(gap: ingest_pb2.Gap, served: Iterable[str]) -> str:
     return reason
 
 
+def check_gap_range(gap: ingest_pb2.Gap, position: int | None) -> None:
+    """Refuse a gap whose end the asset cannot be moved to from ``position``.
+
+    The store keeps positions in a signed 64-bit integer and a frame must fit
+    above the new one, so the end obeys the frames' range
+    (`gearwatch.server.frames.sequence_problem`); a gap that ends at or below
+    ``position`` moves nothing and passes.
+    """
+    if position is not None and gap.last_sequence <= position:
+        return
+    problem = sequence_problem(gap.last_sequence, position)
+    if problem is not None:
+        raise ProtocolError(f"asset {gap.asset}: the gap's last {problem}")
+
+
 def apply_gaps(
     gaps: Iterable[ingest_pb2.Gap],
     committed: MutableMapping[str, int | None],
@@ -67,6 +83,7 @@ def apply_gaps(
     """
     for gap in gaps:
         reason = gap_reason(gap, committed)
+        check_gap_range(gap, committed[gap.asset])
         position = sink.report_gap(gap.asset, gap.first_sequence, gap.last_sequence, reason)
         if position >= 0:
             committed[gap.asset] = position

@@ -46,9 +46,11 @@ from gearwatch.server.frames import (
     parse_hello,
 )
 from gearwatch.server.gaps import apply_gaps
+from gearwatch.server.health import ServedHealth
 from gearwatch.v1 import ingest_pb2
 
 __all__ = [
+    "DEFAULT_HELLO_TIMEOUT_SECONDS",
     "DEFAULT_MAX_MESSAGE_BYTES",
     "KEEPALIVE_OPTIONS",
     "UNARY_RESERVE",
@@ -73,6 +75,14 @@ log = logging.getLogger(__name__)
 
 DEFAULT_MAX_MESSAGE_BYTES = 16 * 1024 * 1024
 """Largest message accepted: 16 MiB holds 16 revolutions of 262,144 samples."""
+
+DEFAULT_HELLO_TIMEOUT_SECONDS = 10.0
+"""How long a new stream may take to send its Hello before it is ended DEADLINE_EXCEEDED.
+
+A stream holds its slot from the moment it opens; without a deadline, streams
+that never speak would lock agents out for good. An agent sends its Hello
+as its first act, so 10 s is far beyond any real one.
+"""
 
 UNARY_RESERVE = 4
 """Pool threads kept back from streams so health checks and admin calls still answer."""
@@ -205,6 +215,26 @@ def _fail(context: grpc.ServicerContext, exc: Exception, what: str) -> NoReturn:
     context.abort(code, message)
 
 
+def _end_silent_stream(context: grpc.ServicerContext, peer: str, seconds: float) -> None:
+    """End a stream that sent no Hello in time: DEADLINE_EXCEEDED with the reason, and a log.
+
+    Runs on a timer while the handler's thread waits for the first message;
+    only cancelling the call wakes it. gRPC's public ``cancel`` gives the
+    client a bare CANCELLED, so the call is cancelled with a status where the
+    running gRPC offers that (its ``_rpc_event``), publicly otherwise.
+    """
+    log.warning("stream from %s sent no Hello within %.1f s: ended", peer, seconds)
+    detail = f"no Hello within {seconds:g} s of opening the stream"
+    call = getattr(getattr(context, "_rpc_event", None), "call", None)
+    try:
+        if call is not None:
+            call.cancel(grpc.StatusCode.DEADLINE_EXCEEDED.value[0], detail)
+            return
+    except Exception:  # a gRPC whose internals moved: the public way still ends it
+        log.debug("cancel with status failed", exc_info=True)
+    context.cancel()  # type: ignore[no-untyped-call]  # grpc's stubs leave it untyped
+
+
 def _metadata_asset(context: grpc.ServicerContext) -> str | None:
     for key, value in context.invocation_metadata():
         if key == ASSET_METADATA_KEY:
@@ -232,6 +262,9 @@ class IngestServicer:
         instead of waiting for a pool thread that may never come.
     max_message_bytes : int
         The server's message limit, told to agents in the Welcome.
+    hello_timeout : float
+        Seconds a new stream may take to send its Hello before it is ended
+        DEADLINE_EXCEEDED (it holds a slot meanwhile).
     max_concurrent_batches : int or None
         Batches validated at the same time (default: twice the number of
         cores, at least 4). Every stream holds a thread; with a thousand of them
@@ -249,8 +282,10 @@ class IngestServicer:
         max_streams: int,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         max_concurrent_batches: int | None = None,
+        hello_timeout: float = DEFAULT_HELLO_TIMEOUT_SECONDS,
     ) -> None:
         self._sink = sink
+        self._hello_timeout = hello_timeout
         workers = max_concurrent_batches or max(4, 2 * (os.cpu_count() or 1))
         self._working = threading.BoundedSemaphore(workers)
         self._max_message_bytes = min(max_message_bytes, 2**32 - 1)  # a uint32 on the wire
@@ -288,7 +323,7 @@ class IngestServicer:
     def _exchange(
         self, requests: Iterator[ingest_pb2.AgentMessage], context: grpc.ServicerContext
     ) -> Iterator[ingest_pb2.ServerMessage]:
-        first = next(requests, None)
+        first = self._first_message(requests, context)
         if first is None:
             return
         hello = parse_hello(first, _metadata_asset(context))
@@ -316,6 +351,20 @@ class IngestServicer:
             yield self._batch(message.batch, validator, committed)
             if self._draining.is_set():
                 raise ShuttingDownError
+
+    def _first_message(
+        self, requests: Iterator[ingest_pb2.AgentMessage], context: grpc.ServicerContext
+    ) -> ingest_pb2.AgentMessage | None:
+        """The stream's first message, or None if it ended (or sent nothing in time)."""
+        timer = threading.Timer(
+            self._hello_timeout, _end_silent_stream, (context, context.peer(), self._hello_timeout)
+        )
+        timer.daemon = True
+        timer.start()
+        try:
+            return next(requests, None)
+        finally:
+            timer.cancel()
 
     def _batch(
         self,
@@ -534,6 +583,7 @@ def build_grpc_server(
     extra_handlers: Iterable[grpc.GenericRpcHandler[Any, Any]] = (),
     credentials: grpc.ServerCredentials | None = None,
     interceptors: Sequence[grpc.ServerInterceptor[Any, Any]] = (),
+    hello_timeout: float = DEFAULT_HELLO_TIMEOUT_SECONDS,
 ) -> tuple[grpc.Server, HealthServicer, int]:
     """Build the gRPC server with Ingest, Admin and health, bound to ``listen`` but not started.
 
@@ -557,13 +607,16 @@ def build_grpc_server(
         TLS (``gearwatch.server.tls``); None listens in plaintext.
     interceptors : sequence of grpc.ServerInterceptor
         Run before every handler (``gearwatch.server.auth.AuthInterceptor``).
+    hello_timeout : float
+        Seconds a new stream may wait before its Hello (`IngestServicer`).
 
     Returns
     -------
     server : grpc.Server
         Call ``server.start()``; stop it with `shutdown`.
     health : grpc_health.v1.health.HealthServicer
-        Reports SERVING for ``""``, ``gearwatch.v1.Ingest`` and ``gearwatch.v1.Admin``.
+        A `gearwatch.server.health.ServedHealth`: SERVING for ``""``,
+        ``gearwatch.v1.Ingest`` and ``gearwatch.v1.Admin``, and no other name.
     port : int
         The bound port.
     """
@@ -575,14 +628,19 @@ def build_grpc_server(
             f"max_streams must be in 1..{max_workers - UNARY_RESERVE} "
             f"(max_workers - {UNARY_RESERVE}), got {streams}"
         )
-    ingest = IngestServicer(sink, max_streams=streams, max_message_bytes=max_message_bytes)
+    ingest = IngestServicer(
+        sink,
+        max_streams=streams,
+        max_message_bytes=max_message_bytes,
+        hello_timeout=hello_timeout,
+    )
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="gearwatch-grpc"),
         handlers=[*_handlers(ingest, AdminServicer(admin)), *extra_handlers],
         options=server_options(max_message_bytes),
         interceptors=list(interceptors),
     )
-    checker = HealthServicer()
+    checker = ServedHealth(_SERVICES)
     health_pb2_grpc.add_HealthServicer_to_server(checker, server)
     for service in _SERVICES:
         checker.set(service, health_pb2.HealthCheckResponse.SERVING)

@@ -8,13 +8,19 @@ browser sees what it is, and 404 for everything else instead of
 prometheus_client's habit of serving metrics on every path.
 
 Each request runs in its own thread, so a slow scraper never blocks another.
+The port answers without a credential, so a client that sends half a request
+and waits must not keep its thread: every read on a connection times out
+after `READ_TIMEOUT_SECONDS`, and at most `MAX_CONNECTIONS` are served at
+once (more are closed on accept), which bounds the threads whatever arrives.
 """
 
 from __future__ import annotations
 
 import html
+import logging
 import socket
 import ssl
+import sys
 import threading
 from collections.abc import Callable, Iterable
 from socketserver import ThreadingMixIn
@@ -28,7 +34,15 @@ from gearwatch.server.metrics import VERSION, BoardCollector
 from gearwatch.server.metrics_text import metrics_app
 from gearwatch.server.tls import TlsServerMixin, with_tls
 
-__all__ = ["MetricsHttpServer", "start_metrics_http"]
+__all__ = ["MAX_CONNECTIONS", "READ_TIMEOUT_SECONDS", "MetricsHttpServer", "start_metrics_http"]
+
+log = logging.getLogger(__name__)
+
+READ_TIMEOUT_SECONDS = 10.0
+"""How long one read on a connection may wait: Prometheus' own scrape timeout."""
+
+MAX_CONNECTIONS = 64
+"""Connections served at once; a scrape takes one, so this is room for many scrapers."""
 
 _POLL_SECONDS = 0.1
 """How often the serving loop checks for `MetricsHttpServer.stop` (it bounds stop's wait)."""
@@ -39,10 +53,45 @@ _WsgiApp = Callable[[_Environ, _StartResponse], Iterable[bytes]]
 
 
 class _ThreadingWSGIServer(ThreadingMixIn, WSGIServer):
-    """One thread per request; daemon threads so a hung scrape cannot block exit."""
+    """One thread per request, at most `MAX_CONNECTIONS`; daemon threads so exit never waits."""
 
     daemon_threads = True
     allow_reuse_address = True
+    max_connections = MAX_CONNECTIONS
+
+    def server_activate(self) -> None:
+        """Listen, with the count of connections being served."""
+        super().server_activate()
+        self._room = threading.BoundedSemaphore(self.max_connections)
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        """Serve in a new thread if there is room; otherwise close the connection at once."""
+        if not self._room.acquire(blocking=False):
+            log.warning(
+                "metrics: %d connections open, refusing %s", self.max_connections, client_address
+            )
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self._room.release()
+            raise
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        """Serve one connection and give its place back."""
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._room.release()
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        """A client that timed out or went away is logged in one line, not a traceback."""
+        exc = sys.exc_info()[1]
+        if isinstance(exc, OSError):  # TimeoutError, ConnectionResetError, BrokenPipeError
+            log.info("metrics: connection from %s ended: %r", client_address, exc)
+            return
+        super().handle_error(request, client_address)
 
 
 class _IPv6WSGIServer(_ThreadingWSGIServer):
@@ -52,7 +101,9 @@ class _IPv6WSGIServer(_ThreadingWSGIServer):
 
 
 class _QuietHandler(WSGIRequestHandler):
-    """Does not write a line to stderr per scrape."""
+    """Does not write a line to stderr per scrape; each read times out (`READ_TIMEOUT_SECONDS`)."""
+
+    timeout = READ_TIMEOUT_SECONDS
 
     def log_message(self, format: str, *args: Any) -> None:
         """Log nothing."""
@@ -121,6 +172,8 @@ def start_metrics_http(
     version: str = VERSION,
     tls: ssl.SSLContext | None = None,
     board: BoardCollector | None = None,
+    read_timeout: float = READ_TIMEOUT_SECONDS,
+    max_connections: int = MAX_CONNECTIONS,
 ) -> tuple[MetricsHttpServer, int]:
     """Serve ``registry`` over HTTP on ``listen`` from a background thread.
 
@@ -138,6 +191,10 @@ def start_metrics_http(
         The results board's collector registered in ``registry``: its part is
         served from each asset's lines rendered once per change
         (`gearwatch.server.metrics_text`), not rebuilt at every scrape.
+    read_timeout : float
+        Seconds one read on a connection may wait before it is closed.
+    max_connections : int
+        Connections served at once; more are closed as they arrive.
 
     Returns
     -------
@@ -163,7 +220,11 @@ def start_metrics_http(
         else metrics_app(registry, board.text, board.left_out)
     )
     app = _router(metrics, version)
-    httpd = make_server(host, port, app, server_class=server_class, handler_class=_QuietHandler)
+    capped: type[Any] = type(
+        server_class.__name__, (server_class,), {"max_connections": max_connections}
+    )
+    handler = type("_TimedHandler", (_QuietHandler,), {"timeout": read_timeout})
+    httpd = make_server(host, port, app, server_class=capped, handler_class=handler)
     thread = threading.Thread(
         target=httpd.serve_forever,
         kwargs={"poll_interval": _POLL_SECONDS},

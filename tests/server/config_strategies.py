@@ -29,6 +29,7 @@ KEYS = (
     "max_workers",
     "max_streams",
     "max_message_bytes",
+    "hello_timeout_seconds",
     "path",
     "cert",
     "key",
@@ -134,7 +135,7 @@ def yaml_values(depth: int = 3) -> st.SearchStrategy[Any]:
 
 
 SECTIONS: dict[str, tuple[str, ...]] = {
-    "grpc": ("listen", "max_workers", "max_streams", "max_message_bytes"),
+    "grpc": ("listen", "max_workers", "max_streams", "max_message_bytes", "hello_timeout_seconds"),
     "metrics": ("listen", "tls"),
     "state": ("path",),
     "tls": ("cert", "key", "client_ca", "ca", "server_name"),

@@ -34,6 +34,7 @@ def test_example_file_loads() -> None:
     assert config.grpc.max_workers == 64
     assert config.grpc.max_streams is None
     assert config.grpc.max_message_bytes == 16 * 1024 * 1024
+    assert config.grpc.hello_timeout_seconds == 10.0
     assert config.metrics.listen == DEFAULT_METRICS_LISTEN
     assert config.state.path == EXAMPLE.parent / DEFAULT_STATE_FILE
     assert config.unknown_assets is UnknownAssets.ACCEPT
@@ -146,6 +147,7 @@ def test_asset_pipelines_inherit_from_the_default_pipeline(tmp_path: Path) -> No
         ("grpc: {max_workers: many}\n", "grpc.max_workers", "integer"),
         ("grpc: {max_workers: true}\n", "grpc.max_workers", "integer"),
         ("grpc: {max_message_bytes: 10}\n", "grpc.max_message_bytes", "integer from 1024"),
+        ("grpc: {hello_timeout_seconds: 0}\n", "grpc.hello_timeout_seconds", "from 0.1 to 3600"),
         ("grpc: [listen]\n", "grpc", "expected a mapping"),
         ("metrics: {listen: ':9109'}\n", "metrics.listen", "HOST:PORT"),
         ("state: {path: ''}\n", "state.path", "file path"),

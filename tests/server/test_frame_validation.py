@@ -23,8 +23,10 @@ from gearwatch.server.config import load_server_config
 from gearwatch.server.frames import (
     EARLIEST_TIMESTAMP_NS,
     MAX_CLOCK_AHEAD_SECONDS,
+    MAX_FIRST_SEQUENCE,
     MAX_HELLO_ASSETS,
     MAX_SEQUENCE,
+    MAX_SEQUENCE_JUMP,
     MIN_SAMPLES_PER_REV,
     PROTOCOL_VERSION,
     ProtocolError,
@@ -113,10 +115,22 @@ def test_speed_is_finite_and_positive_when_present(
     assert reason(frame(0, speed=speed)) is expected
 
 
+def after(last: int, f: ingest_pb2.Frame) -> RejectReason | None:
+    result = decode_frame(f, expected_samples_per_rev=None, last_sequence=last, now=NOW)
+    return result.reason if isinstance(result, Rejection) else None
+
+
 def test_sequences_fit_the_state_store() -> None:
-    assert reason(frame(MAX_SEQUENCE)) is None
-    assert reason(frame(MAX_SEQUENCE + 1)) is RejectReason.SEQUENCE_OUT_OF_RANGE
+    assert after(MAX_SEQUENCE - 1, frame(MAX_SEQUENCE)) is None
+    assert after(MAX_SEQUENCE - 1, frame(MAX_SEQUENCE + 1)) is RejectReason.SEQUENCE_OUT_OF_RANGE
     assert reason(frame(2**64 - 1)) is RejectReason.SEQUENCE_OUT_OF_RANGE
+
+
+def test_a_sequence_jumps_at_most_the_stated_maximum() -> None:
+    assert after(7, frame(7 + MAX_SEQUENCE_JUMP)) is None
+    assert after(7, frame(8 + MAX_SEQUENCE_JUMP)) is RejectReason.SEQUENCE_OUT_OF_RANGE
+    assert reason(frame(MAX_FIRST_SEQUENCE)) is None
+    assert reason(frame(MAX_FIRST_SEQUENCE + 1)) is RejectReason.SEQUENCE_OUT_OF_RANGE
 
 
 def test_revolution_length_has_the_agents_minimum() -> None:

@@ -18,9 +18,11 @@ from hypothesis import strategies as st
 from gearwatch.server.frames import (
     EARLIEST_TIMESTAMP_NS,
     MAX_CLOCK_AHEAD_SECONDS,
+    MAX_FIRST_SEQUENCE,
     MAX_HELLO_ASSETS,
     MAX_SAMPLES_PER_REV,
     MAX_SEQUENCE,
+    MAX_SEQUENCE_JUMP,
     MAX_SPEED_RPM,
     MIN_SAMPLES_PER_REV,
     PROTOCOL_VERSION,
@@ -45,7 +47,13 @@ PROPERTIES = settings(
 )
 
 UINT64 = st.integers(0, 2**64 - 1)
-SEQUENCES = st.one_of(st.integers(0, 40), st.integers(MAX_SEQUENCE - 2, MAX_SEQUENCE + 2), UINT64)
+SEQUENCES = st.one_of(
+    st.integers(0, 40),
+    st.integers(MAX_SEQUENCE - 2, MAX_SEQUENCE + 2),
+    st.integers(MAX_FIRST_SEQUENCE - 2, MAX_FIRST_SEQUENCE + 2),
+    st.integers(MAX_SEQUENCE_JUMP - 2, MAX_SEQUENCE_JUMP + 42),
+    UINT64,
+)
 LENGTHS = st.one_of(st.integers(0, 40), st.sampled_from([MAX_SAMPLES_PER_REV, 2**32 - 1]))
 STAMPS = st.one_of(
     st.integers(-(2**63), 2**63 - 1),
@@ -102,6 +110,11 @@ def oracle(frame: ingest_pb2.Frame, expected: int | None, last: int | None) -> R
         (lambda: not np.isfinite(np.frombuffer(data, "<f4")).all(), RejectReason.NON_FINITE),
         (speed is not None and not math.isfinite(speed), RejectReason.NON_FINITE),
         (frame.sequence > MAX_SEQUENCE, RejectReason.SEQUENCE_OUT_OF_RANGE),
+        (last is None and frame.sequence > MAX_FIRST_SEQUENCE, RejectReason.SEQUENCE_OUT_OF_RANGE),
+        (
+            last is not None and frame.sequence - last > MAX_SEQUENCE_JUMP,
+            RejectReason.SEQUENCE_OUT_OF_RANGE,
+        ),
         (stamp < EARLIEST_TIMESTAMP_NS, RejectReason.BAD_TIMESTAMP),
         (stamp / 1e9 > NOW + MAX_CLOCK_AHEAD_SECONDS, RejectReason.BAD_TIMESTAMP),
         (speed is not None and not 0 < speed <= MAX_SPEED_RPM, RejectReason.BAD_SPEED),

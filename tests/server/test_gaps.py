@@ -15,6 +15,7 @@ from prometheus_client import CollectorRegistry
 
 from gearwatch.server.app import ServerApp
 from gearwatch.server.config import load_server_config
+from gearwatch.server.frames import MAX_SEQUENCE_JUMP
 from gearwatch.server.plugin_host import PluginHost
 from gearwatch.server.store import SqliteStateStore
 from gearwatch.v1 import ingest_pb2, ingest_pb2_grpc
@@ -173,3 +174,75 @@ def test_a_malformed_gap_ends_the_stream_invalid_argument(
     finally:
         stream.close()
     assert dropped(app) is None
+
+
+TOP = 2**63 - 1
+
+
+@pytest.mark.parametrize(
+    ("bad", "message"),
+    [
+        (gap(1, TOP), f"more than {MAX_SEQUENCE_JUMP} above"),
+        (gap(1, 2**63), f"is above {TOP}"),
+        (gap(2**64 - 2, 2**64 - 1), f"is above {TOP}"),
+    ],
+)
+def test_a_gap_to_the_top_of_the_range_is_refused_and_the_asset_goes_on(
+    app: ServerApp, bad: ingest_pb2.Gap, message: str
+) -> None:
+    stream = Stream(app.grpc_port)
+    try:
+        assert committed(stream.send([frame(0)], [])) == 0
+        with pytest.raises(grpc.RpcError) as info:
+            stream.send([], [bad])
+        assert info.value.code() is grpc.StatusCode.INVALID_ARGUMENT  # never INTERNAL
+        assert message in (info.value.details() or "")
+    finally:
+        stream.close()
+    again = Stream(app.grpc_port)
+    try:
+        assert again.welcome.positions[0].committed_sequence == 0
+        ack = again.send([frame(1)], [])
+        assert committed(ack) == 1 and not ack.rejections
+    finally:
+        again.close()
+    assert dropped(app) is None
+
+
+def test_a_gap_of_the_largest_jump_is_taken(app: ServerApp) -> None:
+    stream = Stream(app.grpc_port)
+    try:
+        stream.send([frame(0)], [])
+        after = frame(1)
+        after.sequence = MAX_SEQUENCE_JUMP + 1
+        ack = stream.send([after], [gap(1, MAX_SEQUENCE_JUMP)])
+        assert committed(ack) == MAX_SEQUENCE_JUMP + 1 and not ack.rejections
+    finally:
+        stream.close()
+
+
+def test_a_frame_at_the_top_of_the_range_is_rejected_and_later_frames_go_on(
+    app: ServerApp,
+) -> None:
+    stream = Stream(app.grpc_port)
+    try:
+        stream.send([frame(0)], [])
+        top = frame(1)
+        top.sequence = TOP
+        ack = stream.send([top, frame(1)], [])
+        assert [(r.sequence, r.reason) for r in ack.rejections] == [
+            (TOP, ingest_pb2.Rejection.SEQUENCE_OUT_OF_RANGE)
+        ]
+        assert "more than" in ack.rejections[0].message
+        assert committed(ack) == 1
+        assert committed(stream.send([frame(2)], [])) == 2
+    finally:
+        stream.close()
+    registry = app._registry
+    assert registry is not None
+    assert (
+        registry.get_sample_value(
+            "gearwatch_frames_rejected_total", {"asset": "gb", "reason": "sequence_out_of_range"}
+        )
+        == 1
+    )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 from collections.abc import Iterator, Sequence
@@ -21,6 +22,7 @@ from gearwatch.server.grpc_service import (
     build_grpc_server,
     shutdown,
 )
+from gearwatch.server.health import ServedHealth
 from gearwatch.v1 import ingest_pb2, ingest_pb2_grpc
 
 TIMEOUT = 10.0
@@ -425,3 +427,53 @@ def test_keepalive_agrees_with_the_agent() -> None:
 def test_listen_failure_is_an_os_error(served: Served) -> None:
     with pytest.raises(OSError, match="cannot listen"):
         build_grpc_server(FakeSink(), FakeAdmin(), served.target)
+
+
+def test_health_answers_only_for_served_names_and_keeps_no_other(served: Served) -> None:
+    with grpc.insecure_channel(served.target) as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        for i in range(40):
+            name = f"{i}-" + "x" * 64 * 1024  # the attack sent 8 MiB names
+            watch = stub.Watch(health_pb2.HealthCheckRequest(service=name), timeout=TIMEOUT)
+            replies = list(watch)  # the call ends after one answer
+            assert [r.status for r in replies] == [health_pb2.HealthCheckResponse.SERVICE_UNKNOWN]
+            with pytest.raises(grpc.RpcError) as info:
+                stub.Check(health_pb2.HealthCheckRequest(service=name), timeout=TIMEOUT)
+            assert info.value.code() is grpc.StatusCode.NOT_FOUND
+        watch = stub.Watch(health_pb2.HealthCheckRequest(service=""), timeout=TIMEOUT)
+        assert next(watch).status == health_pb2.HealthCheckResponse.SERVING
+        watch.cancel()
+    assert len(served.health._send_response_callbacks) <= 3  # type: ignore[attr-defined]
+    assert isinstance(served.health, ServedHealth)
+    assert served.health.watched <= {"", "gearwatch.v1.Ingest", "gearwatch.v1.Admin"}
+
+
+def test_a_stream_without_its_hello_is_ended_and_gives_its_slot_back(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    sink = FakeSink()
+    server, _, port = build_grpc_server(
+        sink, FakeAdmin(), "127.0.0.1:0", max_workers=6, max_streams=1, hello_timeout=0.3
+    )
+    server.start()
+    silent = RawStream(f"127.0.0.1:{port}")
+    try:
+        with caplog.at_level(logging.WARNING, logger="gearwatch.server.grpc_service"):
+            err = silent.status()
+        assert err.code() is grpc.StatusCode.DEADLINE_EXCEEDED
+        assert "no Hello within 0.3 s" in (err.details() or "")
+        assert "sent no Hello within 0.3 s" in caplog.text
+        agent = RawStream(f"127.0.0.1:{port}")  # the one slot is free again
+        try:
+            assert positions(agent.hello("gb1")) == {"gb1": None}
+            threading.Event().wait(0.6)  # past the deadline: a stream that said Hello stays
+            assert positions(agent.batch(frame(0))) == {"gb1": 0}
+        finally:
+            agent.close()
+    finally:
+        silent.close()
+        server.stop(0).wait(TIMEOUT)
+
+
+def test_the_hello_deadline_defaults_to_ten_seconds() -> None:
+    assert grpc_service.DEFAULT_HELLO_TIMEOUT_SECONDS == 10.0
