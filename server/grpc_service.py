@@ -416,6 +416,14 @@ class IngestServicer:
         return groups, rejections, touched
 
 
+def _requested_asset(asset: str) -> str:
+    """An Admin request's asset id, checked; `ProtocolError` (INVALID_ARGUMENT) if malformed."""
+    try:
+        return check_asset_id(asset)
+    except ValueError as exc:
+        raise ProtocolError(str(exc)) from None
+
+
 class AdminServicer:
     """Serves ``gearwatch.v1.Admin`` over an `AdminHandler`."""
 
@@ -427,10 +435,7 @@ class AdminServicer:
     ) -> ingest_pb2.RelearnResponse:
         """Re-learn one asset; NOT_FOUND if unknown, INVALID_ARGUMENT if malformed."""
         try:
-            try:
-                asset = check_asset_id(request.asset)
-            except ValueError as exc:
-                raise ProtocolError(str(exc)) from None
+            asset = _requested_asset(request.asset)
             if not self._handler.relearn(asset):
                 raise AssetNotFoundError(f"no asset {asset!r} on this server")
             log.warning("asset %s: re-learn requested by %s", asset, context.peer())
@@ -449,10 +454,7 @@ class AdminServicer:
         (default 16 MiB; a larger one is refused RESOURCE_EXHAUSTED by gRPC).
         """
         try:
-            try:
-                asset = check_asset_id(request.asset)
-            except ValueError as exc:
-                raise ProtocolError(str(exc)) from None
+            asset = _requested_asset(request.asset)
             log.warning(
                 "asset %s: baseline import (%d bytes) requested by %s",
                 asset,
@@ -479,10 +481,7 @@ class AdminServicer:
     ) -> ingest_pb2.EvidenceResponse:
         """The evidence kept for one asset; NOT_FOUND if unknown, INVALID_ARGUMENT if malformed."""
         try:
-            try:
-                asset = check_asset_id(request.asset)
-            except ValueError as exc:
-                raise ProtocolError(str(exc)) from None
+            asset = _requested_asset(request.asset)
             records = self._handler.evidence(asset)
             if records is None:
                 raise AssetNotFoundError(f"no asset {asset!r} on this server")

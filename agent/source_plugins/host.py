@@ -16,14 +16,10 @@ not found.
 
 from __future__ import annotations
 
-import importlib.metadata
 import logging
-import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
-
-import pluggy
 
 from gearwatch.agent.config import ConfigError, FramingConfig, SourceConfig
 from gearwatch.agent.source_plugins import builtin
@@ -37,6 +33,7 @@ from gearwatch.agent.source_plugins.hookspec import (
 )
 from gearwatch.agent.source_plugins.schema import NoOptions, check_schema, read_options
 from gearwatch.agent.sources import Source
+from gearwatch.common.plugin_loading import AUTOLOAD_ENV, DISABLE_ENV, IsolatedPlugins
 
 __all__ = [
     "AUTOLOAD_ENV",
@@ -47,8 +44,6 @@ __all__ = [
     "build_source",
 ]
 
-AUTOLOAD_ENV = "GEARWATCH_DISABLE_PLUGIN_AUTOLOAD"
-DISABLE_ENV = "GEARWATCH_DISABLE_PLUGINS"
 BUILTIN_PLUGIN = "gearwatch.builtin_sources"
 
 log = logging.getLogger(__name__)
@@ -61,23 +56,6 @@ class BrokenSourcePlugin:
     name: str
     origin: str
     reason: str
-
-
-def _reason(exc: BaseException) -> str:
-    message = "; ".join(line.strip() for line in str(exc).splitlines() if line.strip())
-    return f"{type(exc).__name__}: {message}" if message else type(exc).__name__
-
-
-def _origin(ep: importlib.metadata.EntryPoint) -> str:
-    dist = ep.dist
-    if dist is None:
-        return f"entry point {ep.value}"
-    return f"entry point {dist.metadata['Name']}=={dist.version}"
-
-
-def _disabled_from_env() -> list[str]:
-    value = os.environ.get(DISABLE_ENV, "")
-    return [name for name in (part.strip() for part in value.split(",")) if name]
 
 
 class _Collector:
@@ -129,82 +107,29 @@ class SourceHost:
         extra_plugins: Iterable[object] = (),
         disabled: Iterable[str] | None = None,
     ) -> None:
-        self._pm = pluggy.PluginManager(PROJECT)
-        self._pm.add_hookspecs(SourceSpec)
-        self._origins: dict[str, str] = {}
         self._broken: list[BrokenSourcePlugin] = []
-        self._disabled = sorted(set(_disabled_from_env() if disabled is None else disabled))
-        for name in self._disabled:
-            self._pm.set_blocked(name)
-        self._register(builtin, BUILTIN_PLUGIN, "built-in")
-        for plugin in extra_plugins:
-            name = self._pm.get_canonical_name(plugin)
-            self._register(plugin, name, f"plugin {name}")
-        if autoload if autoload is not None else not os.environ.get(AUTOLOAD_ENV):
-            self._load_entry_points()
-        self._check_pending()
-        self._registrations = self._collect()
+        self._plugins = IsolatedPlugins(
+            PROJECT,
+            SourceSpec,
+            builtin=builtin,
+            builtin_name=BUILTIN_PLUGIN,
+            skipped=self._skip,
+            autoload=autoload,
+            extra_plugins=extra_plugins,
+            disabled=disabled,
+        )
+        self._disabled = self._plugins.disabled
+        self._registrations: dict[str, SourceRegistration] = {}
+        self._plugins.call_each("gearwatch_register_sources", self._register_for)
 
-    def _skip(self, name: str, origin: str, reason: str, plugin: object = None) -> None:
-        if plugin is not None and self._pm.is_registered(plugin):
-            self._pm.unregister(plugin=plugin)
-        self._origins.pop(name, None)
+    def _skip(self, name: str, origin: str, reason: str) -> None:
         self._broken.append(BrokenSourcePlugin(name, origin, reason))
         log.info("plugin %s (%s) skipped by the agent: %s", name, origin, reason)
 
-    def _register(self, plugin: object, name: str, origin: str) -> None:
-        if self._pm.is_blocked(name):
-            return
-        if name in self._origins or self._pm.is_registered(plugin):
-            self._skip(name, origin, "the plugin name or object is registered already")
-            return
-        try:
-            self._pm.register(plugin, name=name)
-        except Exception as exc:  # a hook whose arguments do not match its spec
-            self._skip(name, origin, _reason(exc), plugin)
-            return
-        self._origins[name] = origin
-
-    def _load_entry_points(self) -> None:
-        for ep in importlib.metadata.entry_points(group=PROJECT):
-            if self._pm.is_blocked(ep.name):
-                continue
-            origin = _origin(ep)
-            try:
-                plugin = ep.load()
-            except Exception as exc:
-                self._skip(ep.name, origin, f"import of {ep.value!r} failed: {_reason(exc)}")
-                continue
-            self._register(plugin, ep.name, origin)
-
-    def _check_pending(self) -> None:
-        """Skip each plugin that implements a hook neither host specifies."""
-        while True:
-            try:
-                self._pm.check_pending()
-            except pluggy.PluginValidationError as exc:
-                name = self._pm.get_name(exc.plugin) or str(exc.plugin)
-                origin = self._origins.get(name, f"plugin {name}")
-                self._skip(name, origin, _reason(exc), exc.plugin)
-            else:
-                return
-
-    def _collect(self) -> dict[str, SourceRegistration]:
-        """Call each plugin's hook on its own, so one that raises skips only itself."""
-        found: dict[str, SourceRegistration] = {}
-        plugins = [(n, p) for n, p in self._pm.list_name_plugin() if p is not None]
-        for name, plugin in plugins:
-            collector = _Collector(self._origins[name], found)
-            others = [p for _, p in plugins if p is not plugin]
-            call = self._pm.subset_hook_caller("gearwatch_register_sources", others)
-            try:
-                call(register=collector)
-            except Exception as exc:
-                reason = f"gearwatch_register_sources: {_reason(exc)}"
-                self._skip(name, self._origins[name], reason, plugin)
-                continue
-            found.update(collector.found)
-        return found
+    def _register_for(self, origin: str) -> tuple[_Collector, Callable[[], None]]:
+        """The ``register`` one plugin gets, and what keeps its sources if its hook returned."""
+        collector = _Collector(origin, self._registrations)
+        return collector, lambda: self._registrations.update(collector.found)
 
     def registrations(self) -> list[SourceRegistration]:
         """Every registered source, sorted by name."""
