@@ -182,13 +182,17 @@ def test_revolutions_recorded_through_portaudio_have_the_played_count_and_amplit
     for attempt in range(ATTEMPTS):
         got = record(jack_server, device)
         lost = sum(b.lost_before for b in got)
-        if not lost:
+        if got and not lost:
             break
-        # An xrun on a busy shared machine: reported (that is the point), but the
-        # count can then not be checked; try again, and say so.
-        print(f"attempt {attempt + 1}: PortAudio reported overruns ({lost} revolutions)")
+        # An xrun on a busy shared machine, or a stream that never got the
+        # player's samples (the JACK graph not connected in time): reported, but
+        # the count can then not be checked; try again, and say so.
+        print(
+            f"attempt {attempt + 1}: {len(got)} blocks recorded, "
+            f"PortAudio reported overruns of {lost} revolutions"
+        )
     else:
-        pytest.fail(f"an overrun in each of {ATTEMPTS} attempts: machine too busy?")
+        pytest.fail(f"an overrun or no samples in each of {ATTEMPTS} attempts: machine too busy?")
     rows = np.concatenate([b.samples for b in got])
     speeds = np.concatenate([b.speeds() for b in got]).astype(float)
     rms = np.sqrt(np.mean(rows**2, axis=1))
