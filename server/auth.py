@@ -20,7 +20,7 @@ else is ``PERMISSION_DENIED``. Health checks pass unauthenticated, so load
 balancers and probes need no credential.
 
 The interceptor raises `UnauthenticatedError` and `PermissionDeniedError`;
-`gearwatch.server.grpc_service.status_for` turns them into status codes, as
+`gearwatch.server.grpc_errors.status_for` turns them into status codes, as
 it does every other error.
 """
 
@@ -34,7 +34,7 @@ from typing import Any, NoReturn
 import grpc
 
 from gearwatch.common.wire import ASSET_METADATA_KEY
-from gearwatch.server.grpc_service import PermissionDeniedError, UnauthenticatedError, status_for
+from gearwatch.server.grpc_errors import PermissionDeniedError, UnauthenticatedError, status_for
 from gearwatch.server.security_config import AuthConfig, Grant
 from gearwatch.v1 import ingest_pb2
 

@@ -1,4 +1,4 @@
-"""The gRPC face of the server: the Ingest stream, the Admin service, health and shutdown.
+"""The gRPC face of the server: the Ingest stream, health, and building and stopping the server.
 
 The servicers decode nothing themselves and keep no detector state: frames go
 through `gearwatch.server.frames` to a `FrameSink`, operator calls to an
@@ -7,8 +7,8 @@ asset's detector work never stalls another asset's stream; a stream holds its
 thread for its whole life, which is why the pool keeps a few threads back from
 the stream limit for health checks and admin calls.
 
-Exceptions become status codes in one place, `status_for`: the client sees a
-code and a short message, never a traceback (that goes to the server log).
+The Admin service is `gearwatch.server.admin_service`; exceptions become
+status codes in one place, `gearwatch.server.grpc_errors.status_for`.
 
 Examples
 --------
@@ -22,20 +22,17 @@ from __future__ import annotations
 import logging
 import os
 import threading
-import uuid
 import weakref
 from collections.abc import Iterable, Iterator, Sequence
 from concurrent import futures
-from dataclasses import dataclass
-from typing import Any, NoReturn, Protocol
+from typing import Any
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import HealthServicer
 
-from gearwatch.common.ids import check_asset_id
 from gearwatch.common.wire import ASSET_METADATA_KEY
-from gearwatch.server.baseline import BaselineError
+from gearwatch.server.admin_service import AdminHandler, AdminServicer, admin_rpc_handler
 from gearwatch.server.frames import (
     PROTOCOL_VERSION,
     FrameSink,
@@ -46,6 +43,7 @@ from gearwatch.server.frames import (
     parse_hello,
 )
 from gearwatch.server.gaps import apply_gaps
+from gearwatch.server.grpc_errors import ShuttingDownError, TooManyStreamsError, abort_with
 from gearwatch.server.health import ServedHealth
 from gearwatch.v1 import ingest_pb2
 
@@ -54,21 +52,10 @@ __all__ = [
     "DEFAULT_MAX_MESSAGE_BYTES",
     "KEEPALIVE_OPTIONS",
     "UNARY_RESERVE",
-    "AdminHandler",
-    "AdminServicer",
-    "AssetNotFoundError",
-    "AssetStatusData",
-    "DetectorStatusData",
-    "FailedPreconditionError",
     "IngestServicer",
-    "PermissionDeniedError",
-    "ShuttingDownError",
-    "TooManyStreamsError",
-    "UnauthenticatedError",
     "build_grpc_server",
     "server_options",
     "shutdown",
-    "status_for",
 ]
 
 log = logging.getLogger(__name__)
@@ -104,115 +91,6 @@ KEEPALIVE_OPTIONS: tuple[tuple[str, int], ...] = (
 """Keepalive settings; they must agree with the agent's (a test checks it)."""
 
 _STREAM_METHOD = ingest_pb2.DESCRIPTOR.services_by_name["Ingest"].methods_by_name["Stream"]
-_ADMIN_SERVICE = ingest_pb2.DESCRIPTOR.services_by_name["Admin"]
-
-
-class ShuttingDownError(Exception):
-    """The server is draining: the agent should reconnect (to this server or another)."""
-
-
-class TooManyStreamsError(Exception):
-    """The server has no thread left for another stream (backpressure)."""
-
-
-class AssetNotFoundError(LookupError):
-    """An admin call names an asset the server does not know."""
-
-
-class FailedPreconditionError(Exception):
-    """An admin call the asset is not ready for (the message says why and what to do)."""
-
-
-class UnauthenticatedError(Exception):
-    """The caller presented no credential the server accepts (``gearwatch.server.auth``)."""
-
-
-class PermissionDeniedError(Exception):
-    """The caller lacks the right: another asset, or admin (``gearwatch.server.auth``)."""
-
-
-@dataclass(frozen=True)
-class DetectorStatusData:
-    """One detector of an asset, as `AdminHandler.status` reports it.
-
-    ``threshold`` is NaN while not learned; ``cdd`` is the last revolution's decision.
-    """
-
-    name: str
-    phase: str
-    learning_progress: float
-    threshold: float
-    cdd: int
-
-
-@dataclass(frozen=True)
-class AssetStatusData:
-    """One asset as `AdminHandler.status` reports it (``committed_sequence`` None: nothing yet)."""
-
-    asset: str
-    committed_sequence: int | None
-    revolutions: int
-    detectors: tuple[DetectorStatusData, ...] = ()
-
-
-class AdminHandler(Protocol):
-    """What the Admin service calls (implemented by ``gearwatch.server.ingest``)."""
-
-    def relearn(self, asset: str) -> bool:
-        """Forget ``asset``'s baseline and learn anew; ``False`` if the asset is unknown."""
-        ...
-
-    def import_baseline(self, asset: str, baseline: bytes) -> Sequence[str]:
-        """Put a baseline file's bytes under ``asset``; the detectors that took it.
-
-        Raises `AssetNotFoundError`, `FailedPreconditionError`, or
-        ``gearwatch.server.baseline.BaselineError`` (a bad or unfitting file).
-        """
-        ...
-
-    def status(self) -> list[AssetStatusData]:
-        """Every asset the server holds state for."""
-        ...
-
-    def evidence(self, asset: str) -> list[bytes] | None:
-        """The JSON records kept for ``asset`` (``gearwatch.server.evidence``); None if unknown."""
-        ...
-
-
-def status_for(exc: BaseException) -> tuple[grpc.StatusCode, str]:
-    """The status code and client-facing message for an exception raised by a handler.
-
-    The single place that decides what a client sees: malformed input is
-    ``INVALID_ARGUMENT`` with its reason, a draining server ``UNAVAILABLE`` (the
-    agent retries), no room ``RESOURCE_EXHAUSTED`` (retried with backoff), and
-    anything unexpected ``INTERNAL`` with only an id to find the logged traceback.
-    """
-    if isinstance(exc, ProtocolError | BaselineError):
-        return grpc.StatusCode.INVALID_ARGUMENT, str(exc)
-    if isinstance(exc, FailedPreconditionError):
-        return grpc.StatusCode.FAILED_PRECONDITION, str(exc)
-    if isinstance(exc, ShuttingDownError):
-        return grpc.StatusCode.UNAVAILABLE, "server is shutting down"
-    if isinstance(exc, TooManyStreamsError):
-        return grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc)
-    if isinstance(exc, AssetNotFoundError):
-        return grpc.StatusCode.NOT_FOUND, str(exc)
-    if isinstance(exc, UnauthenticatedError):
-        return grpc.StatusCode.UNAUTHENTICATED, str(exc)
-    if isinstance(exc, PermissionDeniedError):
-        return grpc.StatusCode.PERMISSION_DENIED, str(exc)
-    return grpc.StatusCode.INTERNAL, "internal server error"
-
-
-def _fail(context: grpc.ServicerContext, exc: Exception, what: str) -> NoReturn:
-    code, message = status_for(exc)
-    if code is grpc.StatusCode.INTERNAL:
-        incident = uuid.uuid4().hex[:12]
-        log.error("%s failed (incident %s)", what, incident, exc_info=exc)
-        message = f"{message} (incident {incident})"
-    else:
-        log.info("%s ended %s: %s", what, code.name, message)
-    context.abort(code, message)
 
 
 def _end_silent_stream(context: grpc.ServicerContext, peer: str, seconds: float) -> None:
@@ -318,7 +196,7 @@ class IngestServicer:
         except grpc.RpcError:
             log.info("stream from %s: client went away", peer)
         except Exception as exc:
-            _fail(context, exc, f"stream from {peer}")
+            abort_with(context, exc, f"stream from {peer}")
 
     def _exchange(
         self, requests: Iterator[ingest_pb2.AgentMessage], context: grpc.ServicerContext
@@ -416,99 +294,6 @@ class IngestServicer:
         return groups, rejections, touched
 
 
-def _requested_asset(asset: str) -> str:
-    """An Admin request's asset id, checked; `ProtocolError` (INVALID_ARGUMENT) if malformed."""
-    try:
-        return check_asset_id(asset)
-    except ValueError as exc:
-        raise ProtocolError(str(exc)) from None
-
-
-class AdminServicer:
-    """Serves ``gearwatch.v1.Admin`` over an `AdminHandler`."""
-
-    def __init__(self, handler: AdminHandler) -> None:
-        self._handler = handler
-
-    def relearn(
-        self, request: ingest_pb2.RelearnRequest, context: grpc.ServicerContext
-    ) -> ingest_pb2.RelearnResponse:
-        """Re-learn one asset; NOT_FOUND if unknown, INVALID_ARGUMENT if malformed."""
-        try:
-            asset = _requested_asset(request.asset)
-            if not self._handler.relearn(asset):
-                raise AssetNotFoundError(f"no asset {asset!r} on this server")
-            log.warning("asset %s: re-learn requested by %s", asset, context.peer())
-            return ingest_pb2.RelearnResponse()
-        except Exception as exc:
-            _fail(context, exc, "Admin.Relearn")
-
-    def import_baseline(
-        self, request: ingest_pb2.ImportBaselineRequest, context: grpc.ServicerContext
-    ) -> ingest_pb2.ImportBaselineResponse:
-        """Commission an asset on a baseline file; INVALID_ARGUMENT with the reason if refused.
-
-        NOT_FOUND for an asset the server does not serve, FAILED_PRECONDITION
-        for one that has committed no frame yet. The file travels whole in one
-        message, so it must fit the server's ``grpc.max_message_bytes``
-        (default 16 MiB; a larger one is refused RESOURCE_EXHAUSTED by gRPC).
-        """
-        try:
-            asset = _requested_asset(request.asset)
-            log.warning(
-                "asset %s: baseline import (%d bytes) requested by %s",
-                asset,
-                len(request.baseline),
-                context.peer(),
-            )
-            detectors = self._handler.import_baseline(asset, request.baseline)
-            return ingest_pb2.ImportBaselineResponse(detectors=list(detectors))
-        except Exception as exc:
-            _fail(context, exc, "Admin.ImportBaseline")
-
-    def status(
-        self, request: ingest_pb2.StatusRequest, context: grpc.ServicerContext
-    ) -> ingest_pb2.StatusResponse:
-        """Every asset's position, revolutions and detector phases, sorted by asset id."""
-        try:
-            rows = sorted(self._handler.status(), key=lambda row: row.asset)
-            return ingest_pb2.StatusResponse(assets=[_asset_status(row) for row in rows])
-        except Exception as exc:
-            _fail(context, exc, "Admin.Status")
-
-    def evidence(
-        self, request: ingest_pb2.EvidenceRequest, context: grpc.ServicerContext
-    ) -> ingest_pb2.EvidenceResponse:
-        """The evidence kept for one asset; NOT_FOUND if unknown, INVALID_ARGUMENT if malformed."""
-        try:
-            asset = _requested_asset(request.asset)
-            records = self._handler.evidence(asset)
-            if records is None:
-                raise AssetNotFoundError(f"no asset {asset!r} on this server")
-            return ingest_pb2.EvidenceResponse(records=records)
-        except Exception as exc:
-            _fail(context, exc, "Admin.Evidence")
-
-
-def _asset_status(row: AssetStatusData) -> ingest_pb2.AssetStatus:
-    return ingest_pb2.AssetStatus(
-        asset=row.asset,
-        has_committed=row.committed_sequence is not None,
-        committed_sequence=row.committed_sequence or 0,
-        revolutions=row.revolutions,
-        detectors=[
-            ingest_pb2.DetectorStatus(
-                name=d.name,
-                phase=d.phase,
-                learning_progress=d.learning_progress,
-                threshold=d.threshold,
-                cdd=d.cdd,
-            )
-            for d in row.detectors
-        ],
-    )
-
-
 def _handlers(
     ingest: IngestServicer, admin: AdminServicer
 ) -> list[grpc.GenericRpcHandler[Any, Any]]:
@@ -518,39 +303,11 @@ def _handlers(
         request_deserializer=ingest_pb2.AgentMessage.FromString,
         response_serializer=ingest_pb2.ServerMessage.SerializeToString,
     )
-    relearn = grpc.unary_unary_rpc_method_handler(
-        admin.relearn,
-        request_deserializer=ingest_pb2.RelearnRequest.FromString,
-        response_serializer=ingest_pb2.RelearnResponse.SerializeToString,
-    )
-    status = grpc.unary_unary_rpc_method_handler(
-        admin.status,
-        request_deserializer=ingest_pb2.StatusRequest.FromString,
-        response_serializer=ingest_pb2.StatusResponse.SerializeToString,
-    )
-    import_baseline = grpc.unary_unary_rpc_method_handler(
-        admin.import_baseline,
-        request_deserializer=ingest_pb2.ImportBaselineRequest.FromString,
-        response_serializer=ingest_pb2.ImportBaselineResponse.SerializeToString,
-    )
-    evidence = grpc.unary_unary_rpc_method_handler(
-        admin.evidence,
-        request_deserializer=ingest_pb2.EvidenceRequest.FromString,
-        response_serializer=ingest_pb2.EvidenceResponse.SerializeToString,
-    )
     return [
         grpc.method_handlers_generic_handler(
             _STREAM_METHOD.containing_service.full_name, {_STREAM_METHOD.name: stream}
         ),
-        grpc.method_handlers_generic_handler(
-            _ADMIN_SERVICE.full_name,
-            {
-                "Relearn": relearn,
-                "Status": status,
-                "ImportBaseline": import_baseline,
-                "Evidence": evidence,
-            },
-        ),
+        admin_rpc_handler(admin),
     ]
 
 

@@ -34,6 +34,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from gearwatch.plugins.detector import Phase
+from gearwatch.server.admin_service import AssetStatusData, DetectorStatusData
 from gearwatch.server.baseline import decode_baseline, restore_baseline
 from gearwatch.server.config import ServerConfig
 from gearwatch.server.detector_runner import (
@@ -44,12 +45,7 @@ from gearwatch.server.detector_runner import (
 )
 from gearwatch.server.evidence import EvidenceStore
 from gearwatch.server.frames import Rejection, ValidFrame
-from gearwatch.server.grpc_service import (
-    AssetNotFoundError,
-    AssetStatusData,
-    DetectorStatusData,
-    FailedPreconditionError,
-)
+from gearwatch.server.grpc_errors import AssetNotFoundError, FailedPreconditionError
 from gearwatch.server.metrics import ServerMetrics
 from gearwatch.server.pipeline import AssetPipeline, OperatingValues, Scored
 from gearwatch.server.plugin_host import PluginHost

@@ -20,8 +20,9 @@ from gearwatch.agent.transport import (
     StreamClient,
     TransportError,
 )
+from gearwatch.server.admin_service import AssetStatusData
 from gearwatch.server.frames import Rejection, ValidFrame
-from gearwatch.server.grpc_service import AssetStatusData, build_grpc_server
+from gearwatch.server.grpc_service import build_grpc_server
 
 TIMEOUT = 10.0
 SPR = 8

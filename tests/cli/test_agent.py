@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from gearwatch.cli import agent as cli
+from gearwatch.server.admin_service import AssetStatusData
 from gearwatch.server.frames import Rejection, ValidFrame
-from gearwatch.server.grpc_service import AssetStatusData, build_grpc_server
+from gearwatch.server.grpc_service import build_grpc_server
 
 SPR = 8
 

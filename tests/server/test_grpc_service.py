@@ -15,13 +15,9 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from gearwatch.agent import transport
 from gearwatch.server import grpc_service
+from gearwatch.server.admin_service import AssetStatusData, DetectorStatusData
 from gearwatch.server.frames import ASSET_METADATA_KEY, PROTOCOL_VERSION, Rejection, ValidFrame
-from gearwatch.server.grpc_service import (
-    AssetStatusData,
-    DetectorStatusData,
-    build_grpc_server,
-    shutdown,
-)
+from gearwatch.server.grpc_service import build_grpc_server, shutdown
 from gearwatch.server.health import ServedHealth
 from gearwatch.v1 import ingest_pb2, ingest_pb2_grpc
 

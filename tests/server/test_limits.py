@@ -23,8 +23,9 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from gearwatch.agent import transport
 from gearwatch.agent.sources import RevolutionBlock
 from gearwatch.server import grpc_service
+from gearwatch.server.admin_service import AssetStatusData
 from gearwatch.server.frames import PROTOCOL_VERSION, Rejection, ValidFrame
-from gearwatch.server.grpc_service import AssetStatusData, build_grpc_server
+from gearwatch.server.grpc_service import build_grpc_server
 from gearwatch.v1 import ingest_pb2, ingest_pb2_grpc
 
 TIMEOUT = 10.0

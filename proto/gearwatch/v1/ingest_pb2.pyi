@@ -47,9 +47,11 @@ class Gap(_message.Message):
         REASON_UNSPECIFIED: _ClassVar[Gap.Reason]
         BUFFER_FULL: _ClassVar[Gap.Reason]
         BUFFER_DAMAGED: _ClassVar[Gap.Reason]
+        ACQUISITION_OVERRUN: _ClassVar[Gap.Reason]
     REASON_UNSPECIFIED: Gap.Reason
     BUFFER_FULL: Gap.Reason
     BUFFER_DAMAGED: Gap.Reason
+    ACQUISITION_OVERRUN: Gap.Reason
     ASSET_FIELD_NUMBER: _ClassVar[int]
     FIRST_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     LAST_SEQUENCE_FIELD_NUMBER: _ClassVar[int]

@@ -1,0 +1,91 @@
+"""The server's gRPC errors and the one place that turns an exception into a status code.
+
+Handlers raise these (or `ProtocolError`, `BaselineError`); `status_for` decides
+what the client sees: a code and a short message, never a traceback (that goes
+to the server log under an incident id).
+"""
+
+from __future__ import annotations
+
+import logging
+import uuid
+from typing import NoReturn
+
+import grpc
+
+from gearwatch.server.baseline import BaselineError
+from gearwatch.server.frames import ProtocolError
+
+__all__ = [
+    "AssetNotFoundError",
+    "FailedPreconditionError",
+    "PermissionDeniedError",
+    "ShuttingDownError",
+    "TooManyStreamsError",
+    "UnauthenticatedError",
+    "abort_with",
+    "status_for",
+]
+
+log = logging.getLogger("gearwatch.server.grpc_service")
+
+
+class ShuttingDownError(Exception):
+    """The server is draining: the agent should reconnect (to this server or another)."""
+
+
+class TooManyStreamsError(Exception):
+    """The server has no thread left for another stream (backpressure)."""
+
+
+class AssetNotFoundError(LookupError):
+    """An admin call names an asset the server does not know."""
+
+
+class FailedPreconditionError(Exception):
+    """An admin call the asset is not ready for (the message says why and what to do)."""
+
+
+class UnauthenticatedError(Exception):
+    """The caller presented no credential the server accepts (``gearwatch.server.auth``)."""
+
+
+class PermissionDeniedError(Exception):
+    """The caller lacks the right: another asset, or admin (``gearwatch.server.auth``)."""
+
+
+def status_for(exc: BaseException) -> tuple[grpc.StatusCode, str]:
+    """The status code and client-facing message for an exception raised by a handler.
+
+    The single place that decides what a client sees: malformed input is
+    ``INVALID_ARGUMENT`` with its reason, a draining server ``UNAVAILABLE`` (the
+    agent retries), no room ``RESOURCE_EXHAUSTED`` (retried with backoff), and
+    anything unexpected ``INTERNAL`` with only an id to find the logged traceback.
+    """
+    if isinstance(exc, ProtocolError | BaselineError):
+        return grpc.StatusCode.INVALID_ARGUMENT, str(exc)
+    if isinstance(exc, FailedPreconditionError):
+        return grpc.StatusCode.FAILED_PRECONDITION, str(exc)
+    if isinstance(exc, ShuttingDownError):
+        return grpc.StatusCode.UNAVAILABLE, "server is shutting down"
+    if isinstance(exc, TooManyStreamsError):
+        return grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc)
+    if isinstance(exc, AssetNotFoundError):
+        return grpc.StatusCode.NOT_FOUND, str(exc)
+    if isinstance(exc, UnauthenticatedError):
+        return grpc.StatusCode.UNAUTHENTICATED, str(exc)
+    if isinstance(exc, PermissionDeniedError):
+        return grpc.StatusCode.PERMISSION_DENIED, str(exc)
+    return grpc.StatusCode.INTERNAL, "internal server error"
+
+
+def abort_with(context: grpc.ServicerContext, exc: Exception, what: str) -> NoReturn:
+    """End the call with `status_for`'s code; an INTERNAL one is logged with an incident id."""
+    code, message = status_for(exc)
+    if code is grpc.StatusCode.INTERNAL:
+        incident = uuid.uuid4().hex[:12]
+        log.error("%s failed (incident %s)", what, incident, exc_info=exc)
+        message = f"{message} (incident {incident})"
+    else:
+        log.info("%s ended %s: %s", what, code.name, message)
+    context.abort(code, message)
