@@ -10,6 +10,7 @@ come from and how they are cut and batched (``configs/agent.example.yaml``)::
     batch: {revolutions: 16, max_latency_seconds: 0.5}
     buffer: {type: disk, path: /var/lib/gearwatch/buffer/gearbox-1, max_bytes: 268435456}
     connect_timeout_seconds: 30
+    summary_interval_seconds: 60
 
 Files are parsed with ``yaml.safe_load`` only. Every error names the file, the
 key and what was expected, because an agent is usually configured by someone
@@ -27,6 +28,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from gearwatch.agent.activity import DEFAULT_SUMMARY_INTERVAL
 from gearwatch.agent.credentials import ClientTlsConfig, parse_client_tls, parse_token_file
 from gearwatch.common.config_file import ConfigError
 from gearwatch.common.config_file import load_yaml as read_yaml
@@ -239,6 +241,9 @@ class AgentConfig:
     ``connect_timeout_seconds`` bounds an outage (and the first connection):
     past it the agent gives up; ``None`` retries for ever. ``tls`` and
     ``token_file`` say how it proves itself (``gearwatch.agent.credentials``).
+    ``summary_interval_seconds`` paces the log: one summary line per interval,
+    and rejected frames at most one line per reason per interval
+    (`gearwatch.agent.activity`).
     """
 
     server: str
@@ -253,6 +258,7 @@ class AgentConfig:
     origin: str = "command line"
     tls: ClientTlsConfig | None = None
     token_file: Path | None = None
+    summary_interval_seconds: float = DEFAULT_SUMMARY_INTERVAL
 
 
 def _server(opts: Options) -> str:
@@ -376,6 +382,7 @@ def parse_config(data: Any, origin: str) -> AgentConfig:
         origin=origin,
         tls=tls,
         token_file=parse_token_file(opts, tls),
+        summary_interval_seconds=opts.number("summary_interval_seconds", DEFAULT_SUMMARY_INTERVAL),
     )
     if not isinstance(config.agent_id, str):
         raise opts.error("agent_id", "a string", config.agent_id)

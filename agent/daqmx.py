@@ -217,7 +217,9 @@ def _cutter(plan: TaskPlan, context: SourceContext) -> Callable[[], StreamCutter
         return lambda: EdgeCutter(spr, fs=fs, edges=TachoEdges(fs=fs, level=0.5), measured=True)
     rpm = context.framing.rpm
     assert rpm is not None
-    return lambda: EdgeCutter(spr, fs=fs, edges=SteadyEdges(fs=fs, rpm=rpm), measured=False)
+    return lambda: EdgeCutter(
+        spr, fs=fs, edges=SteadyEdges(fs=fs, rpm=rpm, samples_per_rev=spr), measured=False
+    )
 
 
 def live_source(

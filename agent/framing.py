@@ -40,20 +40,40 @@ __all__ = [
     "edge_level",
     "frame_recording",
     "revolution_cutoff",
+    "revolution_half_width",
 ]
 
 
 HALF_WIDTH = 16
-"""Kernel half width (input samples) used by framing; see `resample_at`."""
+"""Kernel half width used by framing, in *output* samples (input samples when upsampling).
+
+The kernel's transition band is about ``2.6 / half_width`` cycles per input
+sample wide (`resample_at`). Downsampling a revolution of ``L`` input samples
+to ``p`` (ratio ``R = L / p > 1``) puts the cut-off at ``0.45 / R`` cycles
+per input sample, so a fixed half width would leave a transition band wider
+than the pass band: at 4:1 an order at 0.6 of the new Nyquist lost 8 % of its
+amplitude and an order at 1.3 times it folded back only 30 dB down; at 10:1,
+30 % and 12 dB. `revolution_half_width` scales the half width with ``R``
+instead, so the response is the same at every ratio in output samples (the
+figures are under `ALIAS_GUARD`).
+"""
 
 ALIAS_GUARD = 0.9
 """Fraction of the lower Nyquist used as resampling cut-off.
 
-The kernel's transition band (about ±0.08 cycles/sample at `HALF_WIDTH` 16)
-straddles the cut-off. A cut-off at Nyquist itself would let content just above
-Nyquist through half-attenuated and fold it onto the top orders; at 90 % the
-Nyquist frequency is 15–30 dB down instead, at the cost of the top tenth of the
+The kernel's transition band (about ±0.08 cycles per output sample at
+`HALF_WIDTH` 16, at any ratio: `revolution_half_width`) straddles the
+cut-off. A cut-off at Nyquist itself would let content just above Nyquist
+through half-attenuated and fold it onto the top orders; at 90 % the Nyquist
+frequency is 15–30 dB down instead, at the cost of the top tenth of the
 order band, which is the least reliable part of it anyway.
+
+The resulting response, for any ratio of input to output samples (tested in
+``tests/agent/test_framing_ratios.py`` from 1.5:1 to 40:1): pass band up to
+0.74 of the output Nyquist order (``0.37·samples_per_rev``), amplitude within
+0.1 %; stop band from 1.25 of it (``0.625·samples_per_rev``: whatever folds
+back from there lands in the pass band), at least 60 dB down (measured: 75 dB
+or more); in between, the top orders fade out.
 """
 
 
@@ -140,9 +160,11 @@ def cut_revolutions(samples: ArrayLike, framing: Framing) -> Revolutions:
     sample ``j`` of revolution ``k`` is taken at input position
     ``s + (k + j/samples_per_rev)·L``, band-limited with cut-off
     ``ALIAS_GUARD · min(0.5, 0.5·samples_per_rev/L)`` (the lower of the two
-    Nyquist frequencies, in cycles per input sample). Without a tacho there is
-    no angle reference, so the start ``s = HALF_WIDTH − 1`` is simply the first
-    position whose kernel lies fully inside the data.
+    Nyquist frequencies, in cycles per input sample) and a kernel of
+    `revolution_half_width` taps either side. Without a tacho there is no
+    angle reference, so the start ``s`` (``HALF_WIDTH − 1`` unless
+    downsampling widens the kernel) is simply the first position whose kernel
+    lies fully inside the data.
 
     Parameters
     ----------
@@ -347,6 +369,23 @@ def revolution_cutoff(rev_len: float, samples_per_rev: int) -> float:
     return ALIAS_GUARD * min(0.5, 0.5 * samples_per_rev / rev_len)
 
 
+def revolution_half_width(rev_len: float, samples_per_rev: int) -> int:
+    """Kernel half width in input samples for ``rev_len`` input samples per revolution.
+
+    `HALF_WIDTH` output samples: as many input samples when upsampling, ``R``
+    times more when downsampling by ``R = rev_len / samples_per_rev``, so the
+    transition band narrows with the cut-off and the anti-alias filter is the
+    same at every ratio (the work per input sample stays the same, since
+    there are ``R`` times fewer outputs).
+
+    Examples
+    --------
+    >>> revolution_half_width(600.0, 1200), revolution_half_width(4800.0, 1200)
+    (16, 64)
+    """
+    return math.ceil(HALF_WIDTH * max(1.0, rev_len / samples_per_rev))
+
+
 def _empty(samples_per_rev: int, n_samples: int) -> Revolutions:
     return Revolutions(np.empty((0, samples_per_rev)), n_samples)
 
@@ -360,7 +399,9 @@ def _cut_angular(signal: NDArray[np.float64], samples_per_rev: int) -> Revolutio
 def _cut_constant_speed(
     signal: NDArray[np.float64], samples_per_rev: int, rev_len: float
 ) -> Revolutions:
-    lo, hi = full_support(signal.size, half_width=HALF_WIDTH)
+    """Revolutions from the first position whose kernel has full support, ``rev_len`` apart."""
+    half_width = revolution_half_width(rev_len, samples_per_rev)
+    lo, hi = full_support(signal.size, half_width=half_width)
     fractions = np.arange(samples_per_rev) / samples_per_rev
     whole = max(0, math.floor((hi - lo) / rev_len)) + 1
     starts = lo + np.arange(whole) * rev_len
@@ -369,7 +410,10 @@ def _cut_constant_speed(
         return _empty(samples_per_rev, signal.size)
     positions = starts[:, None] + fractions[None, :] * rev_len
     block = resample_at(
-        signal, positions, cutoff=revolution_cutoff(rev_len, samples_per_rev), half_width=HALF_WIDTH
+        signal,
+        positions,
+        cutoff=revolution_cutoff(rev_len, samples_per_rev),
+        half_width=half_width,
     )
     covered = math.ceil(lo + starts.size * rev_len) - lo
     return Revolutions(block, signal.size - covered)
@@ -417,11 +461,12 @@ def _cut_between(
     signal: NDArray[np.float64], edges: NDArray[np.float64], samples_per_rev: int
 ) -> Revolutions:
     """Resample the vibration between successive edges, keeping fully supported revolutions."""
-    lo, hi = full_support(signal.size, half_width=HALF_WIDTH)
     fractions = np.arange(samples_per_rev) / samples_per_rev
     starts, lengths = edges[:-1], np.diff(edges)
+    widths = np.array([revolution_half_width(n, samples_per_rev) for n in lengths.tolist()])
+    lo, hi = widths - 1, signal.size - widths  # `full_support` of each revolution's kernel
     keep = (starts >= lo) & (starts + fractions[-1] * lengths < hi)
-    starts, lengths = starts[keep], lengths[keep]
+    starts, lengths, widths = starts[keep], lengths[keep], widths[keep]
     if starts.size == 0:
         return _empty(samples_per_rev, signal.size)
     rows = [
@@ -429,9 +474,11 @@ def _cut_between(
             signal,
             start + fractions * length,
             cutoff=revolution_cutoff(length, samples_per_rev),
-            half_width=HALF_WIDTH,
+            half_width=width,
         )
-        for start, length in zip(starts.tolist(), lengths.tolist(), strict=True)
+        for start, length, width in zip(
+            starts.tolist(), lengths.tolist(), widths.tolist(), strict=True
+        )
     ]
     covered = math.ceil(starts[-1] + lengths[-1]) - math.ceil(starts[0])
     return Revolutions(np.stack(rows), signal.size - covered)

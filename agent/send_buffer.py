@@ -26,9 +26,12 @@ on the stream, since the server moves its committed position past the gap.
 Acquisition overruns. Revolutions a live source lost before they were ever
 cut (`gearwatch.agent.acquisition`) are numbered like any other: each is an
 `OVERRUN_MARKER` record in the store, and a run of them leaves as one
-``Gap``. Until the wire has a reason of its own for them the Gap says
-``BUFFER_FULL`` (`OVERRUN_GAP_REASON`): the acquisition ring, or the device's
-buffer, was full. Every gap is logged once, when first sent.
+``Gap`` of reason ``ACQUISITION_OVERRUN`` (`OVERRUN_GAP_REASON`): the
+acquisition ring, or the device's buffer, was full, and the server counts them
+in ``gearwatch_frames_dropped_total{reason="acquisition_overrun"}``, apart from
+what a full disk buffer lost (``buffer_full``). The agent counts them too
+(``TransportResult.overruns``, the periodic summary line). Every gap is logged
+once, when first sent.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from collections import Counter, deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from gearwatch.agent.activity import DEFAULT_SUMMARY_INTERVAL, RejectionLog
 from gearwatch.agent.disk_buffer import BUFFER_DAMAGED, BUFFER_FULL, Gap
 from gearwatch.agent.record_stores import RecordStore
 from gearwatch.v1 import ingest_pb2
@@ -64,8 +68,8 @@ Its first byte is a protobuf tag of field number 0, which no serialised
 ``Frame`` can start with, so a marker is never mistaken for a revolution.
 """
 
-OVERRUN_GAP_REASON = ingest_pb2.Gap.BUFFER_FULL
-"""The wire reason of an acquisition overrun's Gap (the proto has no reason of its own yet)."""
+OVERRUN_GAP_REASON = ingest_pb2.Gap.ACQUISITION_OVERRUN
+"""The wire reason of an acquisition overrun's Gap (``acquisition_overrun`` on the server)."""
 
 _GAP_BYTES = 192  # an upper bound for one Gap message (asset id of at most 128 bytes)
 
@@ -106,11 +110,21 @@ class SendBuffer:
     batch_revolutions : int
         The largest batch; the time each of the newest that many records was
         appended is kept, for the latency bound.
+    rejections : RejectionLog or None
+        Where rejected frames are logged, paced (one line per reason per
+        interval); None: a `RejectionLog` at the default interval.
     """
 
-    def __init__(self, asset: str, store: RecordStore, batch_revolutions: int) -> None:
+    def __init__(
+        self,
+        asset: str,
+        store: RecordStore,
+        batch_revolutions: int,
+        rejections: RejectionLog | None = None,
+    ) -> None:
         self.asset = asset
         self.store = store
+        self.rejections = rejections or RejectionLog(asset, DEFAULT_SUMMARY_INTERVAL)
         self.cond = threading.Condition()
         self._appended: deque[tuple[int, float]] = deque(maxlen=max(1, batch_revolutions))
         self._cursor = store.first_sequence
@@ -298,10 +312,7 @@ class SendBuffer:
 
     def _reject(self, reason: str, sequence: int, message: str) -> None:
         self.rejected[reason] += 1
-        if self.rejected[reason] <= 3:
-            log.warning(
-                "asset %s: frame %d rejected (%s): %s", self.asset, sequence, reason, message
-            )
+        self.rejections.note(reason, sequence, message)
         self.examples.setdefault(reason, message)
 
     def take(

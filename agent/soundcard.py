@@ -155,6 +155,10 @@ def soundcard_source(options: SoundcardOptions, context: SourceContext) -> Sourc
             f"{context.origin}: source.type: soundcard needs sounddevice and PortAudio "
             f"(pip install 'gearwatch[sounddevice]'; Debian: libportaudio2): {exc}"
         ) from None
+    if options.load_channel is not None:
+        raise context.error(
+            "load_channel", "no value for the soundcard source (stdin and pipe take one)"
+        )
     cutter, speed = make_cutter(options, context)
     del cutter  # built again for every restart after a loss
     rpm = framing.rpm

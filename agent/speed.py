@@ -26,13 +26,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "MIN_PROMINENCE",
+    "PeriodEstimate",
     "SpeedEstimator",
+    "estimate_period",
     "line_frequency",
     "mesh_speed",
     "mesh_speed_estimator",
@@ -79,7 +82,12 @@ def line_frequency(signal: ArrayLike, *, low: float, high: float) -> float | Non
     >>> round(line_frequency(np.sin(2 * np.pi * 0.1234 * n), low=0.1, high=0.15), 5)
     0.1234
     """
-    data = _as_signal(signal)
+    found = _line(_as_signal(signal), low, high)
+    return None if found is None else found[0]
+
+
+def _line(data: NDArray[np.float64], low: float, high: float) -> tuple[float, float] | None:
+    """`line_frequency`, and how many times the line stands above the band's median."""
     if not 0 < low < high <= 0.5:
         raise ValueError(f"need 0 < low < high <= 0.5 cycles per sample, got {low}, {high}")
     size = 1 << math.ceil(math.log2(data.size * _PAD))
@@ -90,11 +98,13 @@ def line_frequency(signal: ArrayLike, *, low: float, high: float) -> float | Non
         raise ValueError("the band is narrower than the spectrum's resolution: use more samples")
     band = magnitude[lo : hi + 1]
     peak = int(np.argmax(band))
-    if band[peak] < MIN_PROMINENCE * float(np.median(band)) or peak in (0, band.size - 1):
+    median = float(np.median(band))
+    if band[peak] < MIN_PROMINENCE * median or peak in (0, band.size - 1):
         return None
     a, b, c = np.log(band[peak - 1 : peak + 2] + 1e-300)
     shift = 0.5 * (a - c) / (a - 2 * b + c)
-    return float((lo + peak + shift) / size)
+    prominence = float(band[peak]) / median if median > 0 else math.inf
+    return float((lo + peak + shift) / size), prominence
 
 
 def mesh_speed(
@@ -209,6 +219,77 @@ def _autocorrelation_peak(data: NDArray[np.float64], low: float, high: float) ->
     curvature = a - 2 * b + c
     shift = 0.5 * (a - c) / curvature if curvature < 0 else 0.0
     return float(lag + shift)
+
+
+@dataclass(frozen=True)
+class PeriodEstimate:
+    """A recording's revolution period, how it was found, and how far to trust it.
+
+    Attributes
+    ----------
+    samples : float
+        Samples per revolution (fractional).
+    confidence : float
+        0 to 1. From the mesh line: ``1 − MIN_PROMINENCE / prominence`` (0
+        for a line just clear of the band's median, 0.9 for one 80 times
+        above it). From the autocorrelation: `repeats`.
+    method : str
+        ``mesh line`` (with teeth) or ``autocorrelation``.
+    repeats : float
+        The signal's normalised autocorrelation at the period (lag rounded),
+        0 to 1: the share of its variance that repeats once a revolution. A
+        gear pair whose pattern repeats only every few revolutions (a hunting
+        tooth) repeats little at one, however sharp its mesh line.
+    prominence : float or None
+        The mesh line over the band's median magnitude (None: autocorrelation).
+    """
+
+    samples: float
+    confidence: float
+    method: str
+    repeats: float
+    prominence: float | None = None
+
+
+def estimate_period(
+    signal: ArrayLike, *, min_samples: float, max_samples: float, teeth: int | None = None
+) -> PeriodEstimate | None:
+    """`revolution_period`, with its confidence: what ``gearwatch inspect FILE --period`` prints.
+
+    Returns None when ``teeth`` is given and no clear mesh line is found.
+
+    Examples
+    --------
+    >>> n = np.arange(20000)
+    >>> signal = np.sin(2 * np.pi * 20 * n / 437.5) + 0.3 * np.sin(2 * np.pi * n / 437.5)
+    >>> found = estimate_period(signal, min_samples=300, max_samples=550, teeth=20)
+    >>> round(found.samples, 2), found.confidence > 0.9, found.method
+    (437.5, True, 'mesh line')
+    """
+    data = _as_signal(signal)
+    period = revolution_period(data, min_samples=min_samples, max_samples=max_samples, teeth=teeth)
+    if period is None:
+        return None
+    repeats = _repeat_share(data, period)
+    if teeth is None:
+        return PeriodEstimate(period, repeats, "autocorrelation", repeats)
+    found = _line(data, teeth / max_samples, min(0.5, teeth / min_samples))
+    assert found is not None  # revolution_period found this very line
+    prominence = found[1]
+    confidence = max(0.0, 1.0 - MIN_PROMINENCE / prominence)
+    return PeriodEstimate(period, confidence, "mesh line", repeats, prominence)
+
+
+def _repeat_share(data: NDArray[np.float64], period: float) -> float:
+    """Correlation of the signal with itself one period later (the lag rounded), clipped to 0..1."""
+    lag = round(period)
+    if not 0 < lag < data.size - 1:
+        return 0.0
+    a, b = data[:-lag] - data[:-lag].mean(), data[lag:] - data[lag:].mean()
+    denominator = float(np.sqrt(np.dot(a, a) * np.dot(b, b)))
+    if denominator == 0.0:
+        return 0.0
+    return float(min(1.0, max(0.0, np.dot(a, b) / denominator)))
 
 
 class SpeedEstimator:

@@ -30,7 +30,11 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from gearwatch.agent.framing import HALF_WIDTH, edge_level, revolution_cutoff
+from gearwatch.agent.framing import (
+    edge_level,
+    revolution_cutoff,
+    revolution_half_width,
+)
 from gearwatch.agent.resampling import resample_at
 
 __all__ = [
@@ -126,12 +130,15 @@ class EdgeSource(Protocol):
 class SteadyEdges:
     """Boundaries every ``fs·60/rpm`` samples from the first fully supported position.
 
-    The first boundary is at ``HALF_WIDTH − 1``, where
-    `~gearwatch.agent.framing.cut_revolutions` starts a recording's first revolution.
+    The first boundary is where `~gearwatch.agent.framing.cut_revolutions`
+    starts a recording's first revolution: the first position whose kernel
+    (`~gearwatch.agent.framing.revolution_half_width` for ``samples_per_rev``)
+    lies inside the data, so both cut the same rows.
     """
 
-    def __init__(self, *, fs: float, rpm: float) -> None:
+    def __init__(self, *, fs: float, rpm: float, samples_per_rev: int) -> None:
         self.revolution_samples = fs * 60.0 / rpm
+        self._first = revolution_half_width(self.revolution_samples, samples_per_rev) - 1
         self._next = 0
 
     @property
@@ -140,7 +147,7 @@ class SteadyEdges:
         return math.inf
 
     def _at(self, k: int) -> float:
-        return HALF_WIDTH - 1 + k * self.revolution_samples
+        return self._first + k * self.revolution_samples
 
     def push(self, pulse: NDArray[np.float64] | None, end: int) -> list[float]:
         """Every boundary up to one revolution past ``end`` (so the last one can be bounded)."""
@@ -275,6 +282,7 @@ class EdgeCutter:
         self._bounds: list[float] = []
         self._covered = 0.0
         self._max_length = MAX_REVOLUTION_SECONDS * fs
+        self._last_length = 0.0  # input samples of the last revolution cut
 
     @property
     def dropped_samples(self) -> int:
@@ -301,15 +309,17 @@ class EdgeCutter:
         while len(self._bounds) >= 2:
             first, end = self._bounds[0], self._bounds[1]
             length = end - first
-            if first - self._start < HALF_WIDTH - 1 or length > self._max_length:
+            width = revolution_half_width(length, self._spr)
+            if first - self._start < width - 1 or length > self._max_length:
                 self._bounds.pop(0)  # the kernel would reach before the data, or a stall
                 continue
-            if first + self._fractions[-1] * length >= self._seen - HALF_WIDTH:
+            if first + self._fractions[-1] * length >= self._seen - width:
                 break  # its last point's kernel needs samples not yet here
             positions = first - self._start + self._fractions * length
             cutoff = revolution_cutoff(length, self._spr)
-            rows.append(resample_at(self._buffer, positions, cutoff=cutoff, half_width=HALF_WIDTH))
+            rows.append(resample_at(self._buffer, positions, cutoff=cutoff, half_width=width))
             lengths.append(length)
+            self._last_length = length
             self._covered += length
             self._bounds.pop(0)
         self._drop_stalled()
@@ -326,10 +336,23 @@ class EdgeCutter:
             self._bounds.clear()
 
     def _trim(self) -> None:
-        """Forget samples no revolution to come can need (its kernel reaches back HALF_WIDTH)."""
+        """Forget samples no revolution to come can need.
+
+        A revolution's kernel reaches back `revolution_half_width` of its
+        length, which is known only at its end: enough is kept for one twice
+        as long as the last one or the one under way (a speed halving within
+        a revolution), at most `MAX_REVOLUTION_SECONDS` long.
+        """
         keep = min(self._bounds[0] if self._bounds else math.inf, self._edges.horizon)
         keep = min(keep, float(self._seen))
-        start = max(self._start, math.floor(keep) - HALF_WIDTH + 1)
+        if self._last_length:
+            longest = min(self._max_length, 2.0 * max(self._last_length, self._seen - keep))
+        else:  # nothing cut yet: the first revolution may be as long as any
+            longest = self._max_length
+        if len(self._bounds) >= 2:
+            longest = max(longest, self._bounds[1] - self._bounds[0])
+        reach = revolution_half_width(longest, self._spr)
+        start = max(self._start, math.floor(keep) - reach + 1)
         if start > self._start:
             self._buffer = self._buffer[start - self._start :]
             self._start = start

@@ -25,6 +25,11 @@ else ``framing.fs`` and ``framing.rpm``: at the constant nominal speed; else
 every ``framing.samples_per_rev`` samples (encoder-clocked sampling). Each
 revolution is stamped with the time the agent read its last sample.
 
+``load_channel`` names another channel as the operating load (a torque or
+current transducer's analog output): it is cut into revolutions exactly as
+the vibration is, and each revolution's mean is sent as the frame's ``load``
+(``Frame.load``, field 7), so detectors can keep a baseline per load bin.
+
 Without a tacho, ``mesh_teeth`` has the speed estimated from the signal: the
 mesh line of a gear of that many teeth on the shaft, searched within
 ``framing.rpm·(1 ± speed_band)``, once a second (`gearwatch.agent.speed`);
@@ -182,6 +187,10 @@ class StreamSource:
         Stamped on revolutions whose speed the cutter does not measure.
     speed : SpeedEstimator or None
         Estimates the speed from the vibration instead (no tacho).
+    load : tuple of (int, StreamCutter) or None
+        The load channel and a cutter of its own, built like ``cutter`` (the
+        same tacho gives it the same boundaries): each revolution's mean is
+        its ``load``.
     """
 
     def __init__(
@@ -196,7 +205,9 @@ class StreamSource:
         cutter: StreamCutter,
         speed_rpm: float | None = None,
         speed: SpeedEstimator | None = None,
+        load: tuple[int, StreamCutter] | None = None,
     ) -> None:
+        self._load = load
         self.name = name
         self._estimator = speed
         self._open = open_stream
@@ -243,8 +254,9 @@ class StreamSource:
                 tacho = None if self._tacho is None else frames[:, self._tacho]
                 if self._estimator is not None:
                     self._estimator.push(frames[:, self._channel])
-                yield from self._emit(self._cutter.push(frames[:, self._channel], tacho))
-            yield from self._emit(self._cutter.finish())
+                cut = self._cutter.push(frames[:, self._channel], tacho)
+                yield from self._emit(cut, self._load_push(frames, tacho))
+            yield from self._emit(self._cutter.finish(), self._load_finish())
         finally:
             stream.close()
         self.trailing_bytes = self._frames.leftover
@@ -257,20 +269,45 @@ class StreamSource:
             self._cutter.dropped_samples,
         )
 
-    def _emit(self, cut: Cut) -> Iterator[RevolutionBlock]:
+    def _load_push(
+        self, frames: NDArray[np.float64], tacho: NDArray[np.float64] | None
+    ) -> NDArray[np.float64] | None:
+        """Each revolution's mean load among those this read completes (None: no load channel)."""
+        if self._load is None:
+            return None
+        channel, cutter = self._load
+        return np.asarray(cutter.push(frames[:, channel], tacho).rows.mean(axis=1))
+
+    def _load_finish(self) -> NDArray[np.float64] | None:
+        if self._load is None:
+            return None
+        return np.asarray(self._load[1].finish().rows.mean(axis=1))
+
+    def _emit(
+        self, cut: Cut, loads: NDArray[np.float64] | None = None
+    ) -> Iterator[RevolutionBlock]:
         rows, speeds = cut.rows, cut.speeds_rpm
+        if loads is not None and loads.shape != (rows.shape[0],):
+            raise SourceError(  # the same boundaries on both channels: a bug if not
+                f"{self.name}: the load channel gave {loads.size} revolutions, the "
+                f"vibration {rows.shape[0]}"
+            )
         finite = np.isfinite(rows).all(axis=1)
+        if loads is not None:
+            finite &= np.isfinite(loads)
         if not finite.all():
             self.non_finite += int((~finite).sum())
             rows = rows[finite]
             speeds = None if speeds is None else speeds[finite]
+            loads = None if loads is None else loads[finite]
         for first in range(0, rows.shape[0], MAX_BLOCK):
             part = rows[first : first + MAX_BLOCK]
             speed = self._speed if speeds is None else speeds[first : first + MAX_BLOCK]
             if speeds is None and self._estimator is not None and self._estimator.latest:
                 speed = self._estimator.latest
+            load = None if loads is None else loads[first : first + MAX_BLOCK]
             self.revolutions += part.shape[0]
-            yield RevolutionBlock(part, self._pacer.stamp(part.shape[0]), speed)
+            yield RevolutionBlock(part, self._pacer.stamp(part.shape[0]), speed, load)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -301,6 +338,12 @@ class StdinOptions:
         default=0.25,
         metadata=bounds(above=0, help="the speed is searched within rpm·(1 ± this), < 1/3"),
     )
+    load_channel: int | None = field(
+        default=None,
+        metadata=bounds(
+            minimum=0, help="0-based load channel: each revolution's mean is sent as its load"
+        ),
+    )
 
     def __post_init__(self) -> None:
         if self.channel >= self.channels:
@@ -313,6 +356,13 @@ class StdinOptions:
             raise OptionError("tacho_level", "no value without a tacho_channel")
         if self.mesh_teeth is not None and self.tacho_channel is not None:
             raise OptionError("mesh_teeth", "no value with a tacho_channel (it measures the speed)")
+        if self.load_channel is not None:
+            if self.load_channel >= self.channels:
+                raise OptionError("load_channel", f"a channel below channels ({self.channels})")
+            if self.load_channel in (self.channel, self.tacho_channel):
+                raise OptionError(
+                    "load_channel", "another channel than the vibration's and tacho's"
+                )
         if not self.speed_band < 1 / 3:
             raise OptionError("speed_band", "a number below 1/3 (the band must be under an octave)")
 
@@ -336,7 +386,9 @@ def make_cutter(options: StdinOptions, context: SourceContext) -> tuple[StreamCu
         edges = TachoEdges(fs=framing.fs, level=options.tacho_level)
         return EdgeCutter(spr, fs=framing.fs, edges=edges, measured=True), None
     if framing.fs is not None and framing.rpm is not None:
-        steady = SteadyEdges(fs=framing.fs, rpm=framing.rpm)
+        steady = SteadyEdges(
+            fs=framing.fs, rpm=framing.rpm, samples_per_rev=framing.samples_per_rev
+        )
         return EdgeCutter(spr, fs=framing.fs, edges=steady, measured=False), framing.rpm
     if framing.fs is not None:
         raise context.error(
@@ -377,6 +429,9 @@ def _stream_source(
         cutter=cutter,
         speed_rpm=speed,
         speed=make_speed_estimator(options, context),
+        load=None
+        if options.load_channel is None
+        else (options.load_channel, make_cutter(options, context)[0]),
     )
 
 

@@ -15,6 +15,13 @@ as a gap). After a reconnect the Welcome says what the server committed
 meanwhile; the rest is sent again under the same sequence numbers, so the
 server applies each revolution once (`gearwatch.agent.send_buffer`).
 
+What it logs (`gearwatch.agent.activity`): a line on connect (the target,
+the assets, the server's committed position and what is to be resent), one
+on reconnect after an outage (its downtime and the revolutions resent), one
+per gap (range and reason), a warning per failed attempt, a summary every
+``summary_interval_seconds`` and rejected frames at most once per reason per
+interval, with their count.
+
 Reconnects wait with jittered exponential backoff (0.2 s doubling to 10 s) and
 happen only for UNAVAILABLE, DEADLINE_EXCEEDED and RESOURCE_EXHAUSTED; any
 other status (INVALID_ARGUMENT, UNAUTHENTICATED, PERMISSION_DENIED, ...) is
@@ -34,6 +41,12 @@ from typing import TYPE_CHECKING, cast
 import grpc
 import numpy as np
 
+from gearwatch.agent.activity import (
+    DEFAULT_SUMMARY_INTERVAL,
+    ActivityCounts,
+    ActivityReporter,
+    RejectionLog,
+)
 from gearwatch.agent.credentials import ChannelSecurity, open_channel
 from gearwatch.agent.record_stores import MemoryStore, RecordStore, encode_revolution
 from gearwatch.agent.send_buffer import SendBuffer
@@ -175,6 +188,9 @@ class StreamClient:
         Where unacknowledged revolutions are kept: a
         `gearwatch.agent.disk_buffer.DiskBuffer` survives a crash (the caller
         opens and closes it); None keeps ``max_buffer_revolutions`` in memory.
+    summary_interval_seconds : float
+        Seconds between two summary lines in the log, and between two lines
+        of rejected frames of one reason (`gearwatch.agent.activity`).
     """
 
     def __init__(
@@ -192,6 +208,7 @@ class StreamClient:
         backoff: Backoff | None = None,
         security: ChannelSecurity | None = None,
         store: RecordStore | None = None,
+        summary_interval_seconds: float = DEFAULT_SUMMARY_INTERVAL,
     ) -> None:
         if batch_revolutions < 1 or max_buffer_revolutions < batch_revolutions:
             raise ValueError("need 1 <= batch_revolutions <= max_buffer_revolutions")
@@ -201,7 +218,9 @@ class StreamClient:
         self._batch = batch_revolutions
         self._latency = max_latency_seconds
         memory = MemoryStore(max_buffer_revolutions) if store is None else store
-        self._buffer = SendBuffer(asset, memory, batch_revolutions)
+        self._rejections = RejectionLog(asset, summary_interval_seconds)
+        self._buffer = SendBuffer(asset, memory, batch_revolutions, self._rejections)
+        self._summary_interval = summary_interval_seconds
         self._connect_timeout = connect_timeout_seconds
         self._handshake_timeout = handshake_timeout_seconds
         self._max_bytes = max_message_bytes
@@ -260,15 +279,33 @@ class StreamClient:
         producer = threading.Thread(
             target=self._produce, args=(blocks,), name=f"source-{self.asset}", daemon=True
         )
+        reporter = ActivityReporter(
+            self.asset, self._activity, self._rejections, self._summary_interval
+        )
         producer.start()
+        reporter.start()
         try:
             self._connect_loop()
         finally:
             self._stopping.set()
             self._buffer.seal()  # no append under way: the caller may close the store
+            reporter.stop()
         if self._source_error is not None:
             raise TransportError(f"source failed: {self._source_error}") from self._source_error
         return self.result()
+
+    def _activity(self) -> ActivityCounts:
+        counts = self._buffer.result()
+        return ActivityCounts(
+            sent=counts.sent,
+            resent=counts.resent,
+            acknowledged=counts.acknowledged,
+            buffered=counts.unacknowledged,
+            rejected=counts.rejected,
+            overruns=counts.overruns,
+            dropped=counts.dropped,
+            reconnects=self._reconnects,
+        )
 
     def _produce(self, blocks: Iterable[RevolutionBlock]) -> None:
         try:
@@ -399,13 +436,17 @@ class StreamClient:
         committed = position.committed_sequence if position and position.has_committed else None
         if self._down_since is None:
             log.info(
-                "asset %s: connected to %s, committed %s",
+                "asset %s: connected to %s, committed %s (the server's position; stream for "
+                "assets %s, agent %s); resending %d revolutions",
                 self.asset,
                 self.target,
                 "nothing" if committed is None else committed,
+                self.asset,
+                self.agent_id or "unnamed",
+                resend,
             )
             return
-        log.warning(
+        log.info(
             "asset %s: reconnected to %s after %.1f s down (reconnect %d), committed %s; "
             "resending %d revolutions",
             self.asset,

@@ -21,11 +21,30 @@ Accepted, it is committed to the state file and the asset monitors from its
 next revolution, without learning. The asset must be served and have
 committed a frame (start its agent first); the file travels in one message,
 within the server's ``grpc.max_message_bytes`` (16 MiB by default).
+
+*Confirmation.* ``relearn``, ``relearn --undo`` and ``reset-numbering`` show
+what they will forget (each detector's phase, S_d and C_dd; a flagged asset
+loudly, as its fault would become the baseline) and ask on a terminal; a
+flagged asset must be confirmed by typing its id. ``--yes`` skips the
+question; without a terminal and without ``--yes`` they refuse (exit 2)
+rather than wait on stdin.
+
+*Audit and undo.* The server records every relearn, import, undo and
+numbering reset (who, when, S_d before and after: ``status --history
+ASSET``; a ``--state`` relearn is recorded in the same file, as the local
+user). A relearn or import keeps the learned baseline it replaced:
+``relearn --undo ASSET`` restores it, once, while it is kept.
+
+``reset-numbering ASSET`` forgets the asset's committed position (after its
+agent's numbering restarted, or reached the top of the range): the next
+frame of any number is accepted; the baseline is kept.
 """
 
 from __future__ import annotations
 
 import argparse
+import getpass
+import socket
 import sys
 from pathlib import Path
 from typing import Any
@@ -35,6 +54,15 @@ import grpc
 from gearwatch.agent.credentials import add_security_arguments, open_channel, security_from_args
 from gearwatch.cli import status_view
 from gearwatch.common.config_file import ConfigError
+from gearwatch.server.audit import (
+    RECORDS_PER_ASSET,
+    Action,
+    AuditError,
+    AuditStore,
+    Outcome,
+    audit_path_for,
+    resolve_history,
+)
 from gearwatch.server.baseline import Baseline, BaselineError, decode_baseline
 from gearwatch.server.store import SqliteStateStore, StoreError, StoreLockedError
 from gearwatch.v1 import ingest_pb2, ingest_pb2_grpc
@@ -55,8 +83,24 @@ def register(subparsers: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     rp.add_argument("asset", metavar="ASSET")
+    rp.add_argument(
+        "--undo",
+        action="store_true",
+        help="restore the baseline the last relearn or import replaced (running server only)",
+    )
+    _yes(rp)
     _target(rp)
     rp.set_defaults(func=_relearn)
+    np_ = subparsers.add_parser(
+        "reset-numbering",
+        help="forget an asset's committed sequence position (its baseline is kept)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    np_.add_argument("asset", metavar="ASSET")
+    _yes(np_)
+    _server_target(np_)
+    np_.set_defaults(func=_reset_numbering)
     ip = subparsers.add_parser(
         "import-baseline",
         help="commission an asset on a baseline file (from replay --baseline-out)",
@@ -77,10 +121,19 @@ def register(subparsers: Any) -> None:
     )
     _target(sp)
     sp.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    sp.add_argument(
+        "--history",
+        metavar="ASSET",
+        help="print ASSET's audit trail: relearns, imports, undos, numbering resets",
+    )
     sp.set_defaults(func=_status)
 
 
 _SERVER_HELP = "a running server's gRPC address (default 127.0.0.1:50051)"
+
+
+def _yes(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--yes", "-y", action="store_true", help="do not ask for confirmation (scripts)")
 
 
 def _target(p: argparse.ArgumentParser) -> None:
@@ -117,33 +170,209 @@ def _rpc_error(what: str, address: str, exc: grpc.RpcError) -> int:
     return 1
 
 
+def _refuse_without_terminal(command: str, args: argparse.Namespace) -> int | None:
+    """Exit 2 unless ``--yes`` or stdin is a terminal (a script must never hang on a prompt)."""
+    if args.yes or sys.stdin.isatty():
+        return None
+    print(
+        f"gearwatch {command}: refusing to change asset {args.asset!r} without confirmation: "
+        "stdin is not a terminal. Check `gearwatch status` and pass --yes to confirm",
+        file=sys.stderr,
+    )
+    return 2
+
+
+def _summary(row: status_view.AssetRow) -> tuple[list[str], list[str]]:
+    """Lines showing each detector, and the detectors that flag the asset now (C_dd = 1)."""
+    if row.detectors is None:
+        return ["  (no baseline: it learns anew already)"], []
+    lines, flagging = [], []
+    for d in row.detectors:
+        if d.phase == "learning":
+            progress = "?" if d.learning_progress is None else f"{100 * d.learning_progress:.0f} %"
+            lines.append(f"  {d.name:<20} learning ({progress})")
+            continue
+        cdd = "?" if d.cdd is None else str(d.cdd)
+        s_d = "?" if d.threshold is None else f"{d.threshold:.4g}"
+        lines.append(f"  {d.name:<20} {d.phase:<10} S_d={s_d:<10} C_dd={cdd}")
+        if d.cdd == 1:
+            flagging.append(d.name)
+    return lines, flagging
+
+
+def _confirm(what: str, row: status_view.AssetRow, consequence: str) -> bool:
+    """Show the asset's detectors and ask; a flagged asset must be confirmed by typing its id."""
+    lines, flagging = _summary(row)
+    err = sys.stderr
+    print(f"{what} asset {row.asset!r}. Now:", file=err)
+    for line in lines:
+        print(line, file=err)
+    print(consequence, file=err)
+    if flagging:
+        bar = "!" * 72
+        print(
+            f"{bar}\n!! {row.asset} IS FLAGGED NOW (C_dd = 1 from {', '.join(flagging)}).\n"
+            "!! A relearn on a faulty gearbox learns the fault as its baseline and it is\n"
+            "!! not flagged again. Relearn only after the repair.\n"
+            f"{bar}",
+            file=err,
+        )
+        prompt = f"Type the asset id ({row.asset}) to go ahead anyway: "
+    else:
+        prompt = "Go ahead? [y/N] "
+    print(prompt, end="", file=err, flush=True)
+    answer = sys.stdin.readline().strip()
+    accepted = answer == row.asset if flagging else answer.lower() in ("y", "yes")
+    if not accepted:
+        print("Nothing changed.", file=err)
+    return accepted
+
+
+def _server_row(stub: ingest_pb2_grpc.AdminStub, asset: str) -> status_view.AssetRow | None:
+    reply = stub.Status(ingest_pb2.StatusRequest(), timeout=_DEADLINE)
+    return next((r for r in status_view.from_reply(reply) if r.asset == asset), None)
+
+
+def _no_asset(command: str, where: str, asset: str) -> int:
+    print(f"gearwatch {command}: {where}: no asset {asset!r}", file=sys.stderr)
+    return 1
+
+
+def _confirmed_on_server(
+    command: str, args: argparse.Namespace, stub: ingest_pb2_grpc.AdminStub, what: str, then: str
+) -> int | None:
+    """None to go ahead; else the exit status (declined 1, unknown asset 1)."""
+    if args.yes:
+        return None
+    row = _server_row(stub, args.asset)
+    if row is None:
+        return _no_asset(command, args.server, args.asset)
+    return None if _confirm(what, row, then) else 1
+
+
+_RELEARN_THEN = (
+    "A relearn forgets this baseline; every detector learns anew from the next revolutions.\n"
+    "`gearwatch relearn --undo {asset}` restores it while the server keeps it."
+)
+
+
 def _relearn(args: argparse.Namespace) -> int:
+    command = "relearn --undo" if args.undo else "relearn"
+    refused = _refuse_without_terminal(command, args)
+    if refused is not None:
+        return refused
+    if args.undo:
+        return _undo(args)
     if args.state is not None:
-        try:
-            with SqliteStateStore(args.state, exclusive=True) as store:
-                if not store.forget_state(args.asset):
-                    print(
-                        f"gearwatch relearn: {args.state}: no asset {args.asset!r}", file=sys.stderr
-                    )
-                    return 1
-        except StoreError as exc:
-            print(f"gearwatch relearn: error: {exc}", file=sys.stderr)
-            if isinstance(exc, StoreLockedError):
-                print(
-                    f"gearwatch relearn: with the server running: gearwatch relearn {args.asset} "
-                    "--server HOST:PORT",
-                    file=sys.stderr,
-                )
-            return 2
-        print(f"{args.asset}: baseline forgotten; it learns anew when the server starts")
-        return 0
+        return _relearn_stopped(args)
     channel, stub = _stub(args)
     with channel:
         try:
+            then = _RELEARN_THEN.format(asset=args.asset)
+            status = _confirmed_on_server("relearn", args, stub, "Relearn forgets", then)
+            if status is not None:
+                return status
             stub.Relearn(ingest_pb2.RelearnRequest(asset=args.asset), timeout=_DEADLINE)
         except grpc.RpcError as exc:
             return _rpc_error("relearn", args.server, exc)
     print(f"{args.asset}: re-learning from the next revolution")
+    return 0
+
+
+def _local_identity() -> str:
+    return f"{getpass.getuser()}@{socket.gethostname()} (gearwatch relearn --state)"
+
+
+def _relearn_stopped(args: argparse.Namespace) -> int:
+    """Forget the asset in the state file under its lock, recorded in the audit file beside it."""
+    try:
+        with SqliteStateStore(args.state, exclusive=True) as store:
+            then = "With --state no baseline is kept: this cannot be undone."
+            try:
+                rows = status_view.from_records(store.load_all().values())
+            except StoreError as exc:  # a damaged record: the relearn is its remedy
+                rows = [status_view.AssetRow(args.asset, None, 0, None)]
+                then = f"Its stored state cannot be read ({exc}).\n{then}"
+            row = next((r for r in rows if r.asset == args.asset), None)
+            if row is None:
+                return _no_asset("relearn", str(args.state), args.asset)
+            if not args.yes and not _confirm("Relearn forgets", row, then):
+                return 1
+            with AuditStore(audit_path_for(args.state)) as audit:
+                record = audit.begin(
+                    args.asset, Action.RELEARN, _local_identity(), status_view.snapshots(row)
+                )
+                forgotten = store.forget_state(args.asset)
+                audit.finish(record, Outcome.DONE, "state file of a stopped server")
+            if not forgotten:
+                return _no_asset("relearn", str(args.state), args.asset)
+    except StoreError as exc:
+        print(f"gearwatch relearn: error: {exc}", file=sys.stderr)
+        if isinstance(exc, StoreLockedError):
+            print(
+                f"gearwatch relearn: with the server running: gearwatch relearn {args.asset} "
+                "--server HOST:PORT",
+                file=sys.stderr,
+            )
+        return 2
+    print(f"{args.asset}: baseline forgotten; it learns anew when the server starts")
+    return 0
+
+
+def _undo(args: argparse.Namespace) -> int:
+    """Restore the kept baseline through the running server."""
+    if args.state is not None:
+        print(
+            "gearwatch relearn --undo: needs the running server (--server): it restores the "
+            "kept baseline as an import does",
+            file=sys.stderr,
+        )
+        return 2
+    channel, stub = _stub(args)
+    with channel:
+        try:
+            then = "The undo replaces it by the baseline the last relearn or import replaced."
+            status = _confirmed_on_server("relearn --undo", args, stub, "An undo replaces", then)
+            if status is not None:
+                return status
+            reply = stub.UndoRelearn(
+                ingest_pb2.UndoRelearnRequest(asset=args.asset), timeout=_IMPORT_DEADLINE
+            )
+        except grpc.RpcError as exc:
+            return _rpc_error("relearn --undo", args.server, exc)
+    print(
+        f"{args.asset}: baseline replaced by audit record {reply.undone_record} restored; "
+        f"monitoring from the next revolution with {', '.join(reply.detectors)}"
+    )
+    return 0
+
+
+def _reset_numbering(args: argparse.Namespace) -> int:
+    refused = _refuse_without_terminal("reset-numbering", args)
+    if refused is not None:
+        return refused
+    channel, stub = _stub(args)
+    with channel:
+        try:
+            if not args.yes:
+                row = _server_row(stub, args.asset)
+                if row is None:
+                    return _no_asset("reset-numbering", args.server, args.asset)
+                position = "-" if row.committed_sequence is None else row.committed_sequence
+                then = (
+                    f"A numbering reset forgets its committed sequence ({position}); the "
+                    "baseline is kept.\nThe agent's next frame of any number is accepted: "
+                    "frames resent under old numbers would be applied again."
+                )
+                if not _confirm("A numbering reset changes", row, then):
+                    return 1
+            reply = stub.ResetNumbering(
+                ingest_pb2.ResetNumberingRequest(asset=args.asset), timeout=_DEADLINE
+            )
+        except grpc.RpcError as exc:
+            return _rpc_error("reset-numbering", args.server, exc)
+    was = f"sequence {reply.previous_sequence}" if reply.had_committed else "nothing committed"
+    print(f"{args.asset}: numbering reset (was {was}); the next frame of any number is accepted")
     return 0
 
 
@@ -205,6 +434,8 @@ def _import_baseline(args: argparse.Namespace) -> int:
 
 def _status(args: argparse.Namespace) -> int:
     """Print the rows of `gearwatch.cli.status_view`, from the state file or the server."""
+    if args.history is not None:
+        return _history(args)
     if args.state is not None:
         try:
             with SqliteStateStore(args.state) as store:
@@ -221,4 +452,42 @@ def _status(args: argparse.Namespace) -> int:
                 return _rpc_error("status", args.server, exc)
         rows = status_view.from_reply(reply)
     (status_view.print_json if args.json else status_view.print_table)(rows, sys.stdout)
+    return 0
+
+
+def _history_stopped(state: Path, asset: str) -> tuple[list[status_view.HistoryRow], int]:
+    """The trail from the audit file beside a stopped server's state file."""
+    with SqliteStateStore(state) as store:
+        records = store.load_all().values()
+        row = next((r for r in status_view.from_records(records) if r.asset == asset), None)
+    path = audit_path_for(state)
+    if not path.exists():
+        return [], RECORDS_PER_ASSET
+    with AuditStore(path, readonly=True) as audit:
+        entries = resolve_history(audit.records(asset), status_view.snapshots(row))
+    return status_view.history_from_entries(entries), RECORDS_PER_ASSET
+
+
+def _history(args: argparse.Namespace) -> int:
+    """``status --history ASSET``: the asset's audit trail, from the server or the audit file."""
+    if args.state is not None:
+        try:
+            rows, kept = _history_stopped(args.state, args.history)
+        except (StoreError, AuditError) as exc:
+            print(f"gearwatch status --history: error: {exc}", file=sys.stderr)
+            return 2
+    else:
+        channel, stub = _stub(args)
+        with channel:
+            try:
+                reply = stub.History(
+                    ingest_pb2.HistoryRequest(asset=args.history), timeout=_DEADLINE
+                )
+            except grpc.RpcError as exc:
+                return _rpc_error("status --history", args.server, exc)
+        rows, kept = status_view.history_from_reply(reply), reply.kept_per_asset
+    if args.json:
+        status_view.print_history_json(rows, sys.stdout)
+    else:
+        status_view.print_history(args.history, rows, kept, sys.stdout)
     return 0

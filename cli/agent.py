@@ -11,6 +11,14 @@ Everything can come from a YAML file (``--config``, see
 Sources: simulator, file, tacho, stdin, pipe, soundcard, and those of installed plugins
 (``gearwatch plugins`` lists them; docs/acquisition.md gives command lines).
 
+Logging: INFO by default (``--log-level`` changes it; ``gearwatch --log-level
+DEBUG agent`` also works): a line on connect (server, assets, the server's
+committed position), on reconnect after an outage (downtime, revolutions
+resent), on every gap (range, reason), a summary every
+``--summary-interval`` seconds (60 by default: revolutions sent, acknowledged,
+buffered, rejections by reason, lost in acquisition, reconnects), and rejected
+frames at most one line per reason per interval, with their count.
+
 Exit status: 0 once every revolution is acknowledged; 1 if the server rejected
 some (the reasons and counts are printed); 2 for a configuration error; 3 if
 the server stayed unreachable past ``--connect-timeout``; 4 for any other fatal
@@ -31,6 +39,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from gearwatch.agent.activity import DEFAULT_SUMMARY_INTERVAL
 from gearwatch.agent.config import (
     AgentConfig,
     ConfigError,
@@ -49,8 +58,10 @@ from gearwatch.agent.transport import (
     TransportError,
     TransportResult,
 )
+from gearwatch.cli.parsing import CommandParser
 
 __all__ = [
+    "DEFAULT_LOG_LEVEL",
     "EXIT_FATAL",
     "EXIT_INTERRUPTED",
     "EXIT_OK",
@@ -59,6 +70,7 @@ __all__ = [
     "EXIT_USAGE",
     "add_arguments",
     "config_from_args",
+    "configure_logging",
     "main",
     "register",
     "run",
@@ -72,6 +84,11 @@ EXIT_FATAL = 4
 EXIT_INTERRUPTED = 130
 
 _PROG = "gearwatch-agent"
+
+DEFAULT_LOG_LEVEL = "INFO"
+"""The agent's log level without ``--log-level``: connects, gaps and summaries show."""
+
+_LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 
 def _rate(text: str) -> str | float:
@@ -117,6 +134,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     files.add_argument("--tacho-channel", type=int, metavar="C", help="0-based pulse channel")
     files.add_argument(
         "--channels", type=int, metavar="N", help="stdin, pipe: interleaved float32 channels (1)"
+    )
+    files.add_argument(
+        "--load-channel",
+        type=int,
+        metavar="C",
+        help="stdin, pipe: 0-based load channel; each revolution's mean is sent as its load",
     )
     files.add_argument(
         "--path", metavar="PATH", help="pipe: a named pipe to read or a UNIX socket to connect to"
@@ -168,6 +191,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     link.add_argument(
         "--connect-timeout", type=float, metavar="S", help="longest outage before giving up (30)"
     )
+    link.add_argument(
+        "--summary-interval",
+        type=float,
+        metavar="S",
+        help=f"seconds between summary lines and between rejection lines of one reason "
+        f"({DEFAULT_SUMMARY_INTERVAL:g})",
+    )
+    parser.add_argument(
+        "--log-level",
+        dest="agent_log_level",
+        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+        help=f"default {DEFAULT_LOG_LEVEL}: connects, reconnects, gaps and a periodic summary",
+    )
     add_security_arguments(parser)
 
 
@@ -200,6 +236,7 @@ def _overrides(args: argparse.Namespace, base: Any) -> dict[str, Any]:
         "source.channel": args.channel,
         "source.tacho_channel": args.tacho_channel,
         "source.channels": args.channels,
+        "source.load_channel": args.load_channel,
         "source.path": args.path,
         "source.tacho_level": args.tacho_level,
         "source.variable": args.variable,
@@ -216,6 +253,7 @@ def _overrides(args: argparse.Namespace, base: Any) -> dict[str, Any]:
         "buffer.max_bytes": args.buffer_max_bytes,
         "buffer.fsync": args.buffer_fsync,
         "connect_timeout_seconds": args.connect_timeout,
+        "summary_interval_seconds": args.summary_interval,
     }
     out.update({key: value for key, value in pairs.items() if value is not None})
     out.update(security_overrides(args, base))
@@ -292,8 +330,26 @@ def _report(config: AgentConfig, source: Source, result: TransportResult) -> int
     return EXIT_OK
 
 
+def configure_logging(level: str | None) -> None:
+    """The agent's log level: ``level`` if given, else INFO (DEBUG if already set).
+
+    ``gearwatch`` configures logging before the subcommand runs, at its own
+    ``--log-level`` (WARNING unless given); an agent is read through its log,
+    so without its own ``--log-level`` it lowers that to INFO, and keeps a
+    DEBUG asked for on the ``gearwatch`` command line.
+    """
+    root = logging.getLogger()
+    if not root.handlers:
+        logging.basicConfig(format=_LOG_FORMAT)
+    if level is not None:
+        root.setLevel(level)
+    elif root.level == logging.NOTSET or root.level > logging.INFO:
+        root.setLevel(DEFAULT_LOG_LEVEL)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the agent with parsed options; returns the exit status."""
+    configure_logging(getattr(args, "agent_log_level", None))
     try:
         config = config_from_args(args)
         source = build_source(config.source, config.framing)
@@ -318,6 +374,7 @@ def run(args: argparse.Namespace) -> int:
         handshake_timeout_seconds=10.0 if timeout is None else min(10.0, timeout),
         security=security,
         store=store,
+        summary_interval_seconds=config.summary_interval_seconds,
     )
     try:
         with _signals(client):
@@ -336,23 +393,13 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``gearwatch-agent``; returns the exit status."""
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog=_PROG,
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument(
-        "--log-level",
-        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
-        help="default: WARNING, and connects and reconnects (INFO) always",
-    )
     add_arguments(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level or "WARNING", format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
-    if args.log_level is None:
-        logging.getLogger("gearwatch.agent.transport").setLevel(logging.INFO)
     return run(args)
 
 

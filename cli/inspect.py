@@ -8,6 +8,16 @@ with `gearwatch.offline.inspect.write_inspection`: ``evidence.json``,
 (no flagged revolution with a TSA yet) is not written, and the command says
 so. The connection options are those of ``gearwatch status``; the call needs
 an ``admin: true`` identity when the server checks identities.
+
+``gearwatch inspect FILE --period --period-range MIN MAX [--period-teeth Z]``
+instead reads a recording whose sampling rate nobody knows and estimates its
+revolution period in samples (`gearwatch.agent.speed.estimate_period`: the
+mesh line of a ``Z``-tooth gear, or the autocorrelation's highest peak in the
+range), with its confidence (the share of the signal repeating once a
+revolution) and the framing it implies: ``--period`` for the agent's file
+source and ``gearwatch replay``. Exit status 0, 1 when no clear period is
+found (or its confidence is below 0.2), 2 for a usage error or an unreadable
+file.
 """
 
 from __future__ import annotations
@@ -20,6 +30,8 @@ from typing import Any
 import grpc
 
 from gearwatch.agent.credentials import add_security_arguments, open_channel, security_from_args
+from gearwatch.agent.recordings import RecordingError, load_recording
+from gearwatch.agent.speed import PeriodEstimate, estimate_period
 from gearwatch.common.config_file import ConfigError
 from gearwatch.offline.inspect import PlotUnavailableError, write_inspection
 from gearwatch.server.evidence import decode_records
@@ -33,6 +45,9 @@ _DEADLINE = 30.0
 _MAX_RECEIVE_BYTES = 64 * 1024 * 1024
 """The client's receive limit: above any response the server's ring and trends make."""
 
+LOW_CONFIDENCE = 0.2
+"""Below this share of the signal repeating once a revolution, the period is not trusted."""
+
 
 def register(subparsers: Any) -> None:
     """Add ``inspect`` to the ``gearwatch`` parser."""
@@ -42,7 +57,7 @@ def register(subparsers: Any) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("asset", metavar="ASSET")
+    p.add_argument("asset", metavar="ASSET|FILE", help="an asset id, or a recording with --period")
     p.add_argument(
         "--server",
         default="127.0.0.1:50051",
@@ -56,8 +71,95 @@ def register(subparsers: Any) -> None:
         metavar="DIR",
         help="where to write (default inspect-ASSET)",
     )
+    period = p.add_argument_group("a recording's revolution period (FILE --period)")
+    period.add_argument(
+        "--period",
+        action="store_true",
+        help="estimate the revolution period of the recording FILE (its rate unknown)",
+    )
+    add_period_arguments(period)
+    period.add_argument("--channel", type=int, default=0, metavar="C", help="0-based column (0)")
+    period.add_argument("--variable", metavar="NAME", help="array in a .mat file")
     add_security_arguments(p)
     p.set_defaults(func=_inspect)
+
+
+def add_period_arguments(group: Any) -> None:
+    """``--period-range`` and ``--period-teeth``, shared with ``gearwatch replay``."""
+    group.add_argument(
+        "--period-range",
+        type=float,
+        nargs=2,
+        metavar=("MIN", "MAX"),
+        help="samples per revolution lie in this range (with --period-teeth: under an octave)",
+    )
+    group.add_argument(
+        "--period-teeth",
+        type=int,
+        metavar="Z",
+        help="a Z-tooth gear on the shaft: the period from its mesh line (more precise)",
+    )
+
+
+def period_of(
+    path: Path, *, channel: int | None, variable: str | None, args: argparse.Namespace
+) -> tuple[PeriodEstimate | None, int]:
+    """Load ``path``, estimate its period; and its samples (`ValueError` for bad input)."""
+    if args.period_range is None:
+        raise ValueError(
+            "--period-range MIN MAX is needed: a gear signal also repeats every tooth and every "
+            "few revolutions, so the range must hold one revolution and not two"
+        )
+    low, high = args.period_range
+    recording = load_recording(path, channel=channel, variable=variable)
+    found = estimate_period(
+        recording.samples, min_samples=low, max_samples=high, teeth=args.period_teeth
+    )
+    return found, int(recording.samples.size)
+
+
+def describe_period(path: Path, found: PeriodEstimate, size: int | None = None) -> list[str]:
+    """The lines ``inspect --period`` prints for an estimate."""
+    why = (
+        f"the mesh line stands {found.prominence:.0f} times above the band's median"
+        if found.prominence is not None
+        else "the share of the signal repeating once a revolution"
+    )
+    lines = [
+        f"{path}: revolution period {found.samples:.3f} samples ({found.method}; confidence "
+        f"{found.confidence:.2f}: {why}; {found.repeats:.0%} of the signal repeats once a "
+        "revolution)",
+        f"  samples per revolution: {found.samples:.3f} (about {round(found.samples)}); frame "
+        f"with --period {found.samples:.3f} (gearwatch replay, the agent's file source), "
+        "--samples-per-rev N to resample to N",
+    ]
+    if size is not None:
+        lines.insert(1, f"  {size} samples: {size / found.samples:.1f} revolutions")
+    if found.confidence < LOW_CONFIDENCE:
+        lines.append(
+            f"  low confidence (below {LOW_CONFIDENCE}): the signal barely repeats at this "
+            "period; check the range, the channel, or give --period-teeth"
+        )
+    return lines
+
+
+def _inspect_period(args: argparse.Namespace) -> int:
+    path = Path(args.asset)
+    try:
+        found, size = period_of(path, channel=args.channel, variable=args.variable, args=args)
+    except (RecordingError, ValueError) as exc:
+        print(f"gearwatch inspect: {exc}", file=sys.stderr)
+        return 2
+    if found is None:
+        print(
+            f"gearwatch inspect: {path}: no clear mesh line of {args.period_teeth} teeth between "
+            f"{args.period_range[0]:g} and {args.period_range[1]:g} samples a revolution",
+            file=sys.stderr,
+        )
+        return 1
+    for line in describe_period(path, found, size):
+        print(line)
+    return 1 if found.confidence < LOW_CONFIDENCE else 0
 
 
 def fetch_records(args: argparse.Namespace) -> list[bytes]:
@@ -72,6 +174,13 @@ def fetch_records(args: argparse.Namespace) -> list[bytes]:
 
 
 def _inspect(args: argparse.Namespace) -> int:
+    if args.period:
+        return _inspect_period(args)
+    if args.period_range is not None or args.period_teeth is not None:
+        print(
+            "gearwatch inspect: --period-range and --period-teeth go with --period", file=sys.stderr
+        )
+        return 2
     out = args.out or Path(f"inspect-{args.asset}")
     try:
         records = fetch_records(args)

@@ -26,15 +26,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 from collections.abc import Iterator, Mapping
-from contextlib import ExitStack, contextmanager
+from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any
 
 from gearwatch.agent.framing import Framing
+from gearwatch.cli.inspect import LOW_CONFIDENCE, add_period_arguments, describe_period, period_of
 from gearwatch.common.config_file import load_yaml
 from gearwatch.offline.baseline_file import read_baseline, replay_baseline, write_baseline
 from gearwatch.offline.compare import compare_rows, format_table
@@ -67,8 +67,6 @@ would leave those figures unreproducible by their documented command.
 
 DEFAULT_SAMPLES_PER_REV = 1200
 """Samples a revolution without ``--samples-per-rev``, a config's framing or a baseline."""
-
-_PULSE_LOGGER = "gearwatch.server.sensor_faults.encoder_slip"
 
 
 def _default_detectors() -> str:
@@ -124,6 +122,21 @@ def _add_inputs(p: argparse.ArgumentParser) -> None:
         help="0-based column of a CSV or channel of a WAV/.npy, or a CSV column's header name",
     )
     p.add_argument("--variable", metavar="NAME", help="array to read from a .mat file")
+    period = p.add_argument_group("a recording of unknown sampling rate")
+    period.add_argument(
+        "--period",
+        metavar="N|estimate",
+        help="samples per revolution of the input (instead of --fs and --rpm); estimate: "
+        "measured on the first FILE (gearwatch inspect FILE --period shows it first)",
+    )
+    period.add_argument(
+        "--estimate-period",
+        action="store_const",
+        const="estimate",
+        dest="period",
+        help="the same as --period estimate",
+    )
+    add_period_arguments(period)
     p.add_argument(
         "--learn-revolutions",
         type=int,
@@ -229,10 +242,58 @@ def _framing(
     spr = args.samples_per_rev or section.get("samples_per_rev", default_spr)
     fs = args.fs if args.fs is not None else section.get("fs")
     rpm = args.rpm if args.rpm is not None else section.get("rpm")
+    if args.period is not None:
+        if fs is not None or rpm is not None:
+            raise ConfigError("--period: no value with --fs or --rpm (they set the period)")
+        fs, rpm = _period(args), 60.0  # one revolution a second, of `period` samples
+    elif args.period_range is not None or args.period_teeth is not None:
+        raise ConfigError("--period-range and --period-teeth go with --period estimate")
     try:
         return Framing(samples_per_rev=spr, fs=fs, rpm=rpm)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"framing: {exc}") from exc
+
+
+def _period(args: argparse.Namespace) -> float:
+    """``--period``: a number, or estimated on the first file (said on stderr)."""
+    if args.period != "estimate":
+        try:
+            value = float(args.period)
+        except ValueError:
+            value = 0.0
+        if not value > 1:
+            raise ConfigError(
+                f"--period: expected estimate or samples a revolution > 1, got {args.period!r}"
+            )
+        return value
+    path = args.files[0]
+    channel = (
+        int(args.channel) if args.channel is not None and str(args.channel).isdigit() else None
+    )
+    if args.channel is not None and channel is None:
+        raise ConfigError("--period estimate: --channel must be a 0-based number")
+    try:
+        found, size = period_of(path, channel=channel, variable=args.variable, args=args)
+    except ValueError as exc:
+        raise ConfigError(f"--period estimate: {exc}") from None
+    if found is None:
+        raise ConfigError(
+            f"--period estimate: {path}: no clear mesh line of {args.period_teeth} teeth in the "
+            "range: give --period as a number"
+        )
+    if found.confidence < LOW_CONFIDENCE:
+        raise ConfigError(
+            f"--period estimate: {path}: {found.samples:.3f} samples a revolution, but with a "
+            f"confidence of {found.confidence:.2f} only: check with gearwatch inspect FILE "
+            "--period, then give --period as a number"
+        )
+    for line in describe_period(path, found, size):
+        print(f"gearwatch: {line.strip()}", file=sys.stderr)
+    print(
+        f"gearwatch: every file is framed at {found.samples:.3f} samples a revolution",
+        file=sys.stderr,
+    )
+    return found.samples
 
 
 def _pipeline(
@@ -285,6 +346,20 @@ class _Inputs:
     evidence: EvidenceCollector | None = None
 
 
+def _time_sampled(pipeline: PipelineConfig, framing: Framing) -> PipelineConfig:
+    """Tell the sensor checks that revolutions cut by time have no encoder pulse to miss.
+
+    A recording framed with ``--fs``/``--rpm`` (or a tacho) is resampled to
+    angle: the missed-pulse check has nothing to find there, and would only
+    turn itself off with a warning on every replay
+    (`gearwatch.server.sensor_faults.encoder_slip`).
+    """
+    faults = pipeline.sensor_faults
+    if framing.angular or faults is None or not faults.encoder_clocked:
+        return pipeline
+    return replace(pipeline, sensor_faults=replace(faults, encoder_clocked=False))
+
+
 def _inputs(args: argparse.Namespace, default: PipelineConfig) -> _Inputs:
     """Framing, pipeline and baseline; what the user leaves out comes from the baseline."""
     where = str(args.config) if args.config else "--config"
@@ -292,7 +367,7 @@ def _inputs(args: argparse.Namespace, default: PipelineConfig) -> _Inputs:
     baseline = None if args.baseline is None else read_baseline(args.baseline)
     spr = DEFAULT_SAMPLES_PER_REV if baseline is None else baseline.samples_per_rev
     framing = _framing(args, config, where, spr)
-    pipeline = _pipeline(args, config, where, default)
+    pipeline = _time_sampled(_pipeline(args, config, where, default), framing)
     if (
         baseline is not None
         and args.learn_revolutions is None
@@ -377,35 +452,6 @@ def _finish(summary: ReplaySummary, rows: list[ReplayRow], plot: Path | None) ->
     return 1 if summary.failed_files or summary.detector_errors else 0
 
 
-class _NoPulseCheckNotice(logging.Filter):
-    """Drops the sensor screen's "missed-pulse check off" warning.
-
-    The check compares each revolution's angular lag against the healthy
-    average, which is meaningful for encoder-sampled revolutions only. A
-    time-sampled recording is cut at the nominal speed, with no encoder, so
-    the check always finds the lag too noisy and turns itself off: true, but
-    nothing for the user to do, and said on every such replay.
-    """
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return "missed-pulse check off" not in str(record.msg)
-
-
-@contextmanager
-def _time_sampled_quiet(framing: Framing) -> Iterator[None]:
-    """Around a replay: no missed-pulse notice when revolutions are cut by time."""
-    if framing.angular:
-        yield
-        return
-    logger = logging.getLogger(_PULSE_LOGGER)
-    notice = _NoPulseCheckNotice()
-    logger.addFilter(notice)
-    try:
-        yield
-    finally:
-        logger.removeFilter(notice)
-
-
 def _guarded(run: Any, args: argparse.Namespace) -> int:
     try:
         return int(run(args))
@@ -439,7 +485,7 @@ def _replay(args: argparse.Namespace) -> int:
 
     inputs = _inputs(args, OFFLINE_PIPELINE)
     rows = _rows(args, inputs, summary)  # a baseline that does not fit stops here, --out untouched
-    with ExitStack() as stack, _time_sampled_quiet(inputs.framing):
+    with ExitStack() as stack:
         out = _open_out(stack, args.out)
         write_rows(keep(rows), out, fmt)
     _save_baseline(args, inputs, summary)
@@ -450,8 +496,7 @@ def _replay(args: argparse.Namespace) -> int:
 def _compare(args: argparse.Namespace) -> int:
     summary = ReplaySummary()
     inputs = _inputs(args, OFFLINE_PIPELINE)
-    with _time_sampled_quiet(inputs.framing):
-        rows = list(_rows(args, inputs, summary))
+    rows = list(_rows(args, inputs, summary))
     comparison = compare_rows(
         rows,
         alarm_fraction=args.alarm_fraction,

@@ -6,6 +6,11 @@ revolutions applied over its life (persisted with its state, not a process
 counter), and per detector its phase, learning progress, threshold S_d and
 last decision C_dd. ``--json`` prints the rows as JSON for scripts.
 
+``--history ASSET`` prints the asset's audit trail instead
+(`gearwatch.server.audit`): per operator action its time, who asked, the
+outcome, and each detector's S_d before and the S_d it led to (the one in
+force at the next action, or now; ``?`` while learning).
+
 From a state file the rows come from each asset's typed record
 (`gearwatch.server.state.AssetState`): progress is the detector's learned count
 over the pipeline's ``learn_revolutions``; S_d and C_dd are the latest results
@@ -16,16 +21,32 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
 from typing import Any, TextIO
 
 from gearwatch.plugins.detector import Phase
+from gearwatch.server.audit import DetectorSnapshot, HistoryEntry
 from gearwatch.server.state import SlotState
 from gearwatch.server.store import AssetRecord
 from gearwatch.v1 import ingest_pb2
 
-__all__ = ["AssetRow", "DetectorRow", "from_records", "from_reply", "print_json", "print_table"]
+__all__ = [
+    "AssetRow",
+    "DetectorRow",
+    "HistoryDetector",
+    "HistoryRow",
+    "from_records",
+    "from_reply",
+    "history_from_entries",
+    "history_from_reply",
+    "print_history",
+    "print_history_json",
+    "print_json",
+    "print_table",
+    "snapshots",
+]
 
 
 @dataclass(frozen=True)
@@ -135,5 +156,149 @@ def print_table(rows: Iterable[AssetRow], out: TextIO) -> None:
 
 def print_json(rows: Iterable[AssetRow], out: TextIO) -> None:
     """The rows as a JSON list (null for unknown values), for scripts."""
+    json.dump([asdict(row) for row in rows], out, indent=2, allow_nan=False)
+    out.write("\n")
+
+
+# -- the audit trail (--history) ------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class HistoryDetector:
+    """One detector in an audit record: S_d (None: not learned) before and after."""
+
+    name: str
+    phase_before: str
+    threshold_before: float | None
+    cdd_before: int
+    threshold_after: float | None
+    phase_after: str | None
+
+
+@dataclass(frozen=True)
+class HistoryRow:
+    """One operator action on an asset (``time`` UTC, ISO 8601)."""
+
+    id: int
+    time: str
+    identity: str
+    action: str
+    outcome: str
+    detail: str
+    undoable: bool
+    detectors: tuple[HistoryDetector, ...]
+
+
+def _iso(unix_nano: int) -> str:
+    when = datetime.fromtimestamp(unix_nano / 1e9, UTC).replace(microsecond=0)
+    return when.isoformat().replace("+00:00", "Z")
+
+
+def _enum_text(name: str) -> str:
+    return name.lower().replace("_", "-")
+
+
+def history_from_reply(reply: ingest_pb2.HistoryResponse) -> list[HistoryRow]:
+    """Rows from the Admin History reply of a running server."""
+    record = ingest_pb2.AuditRecord
+    return [
+        HistoryRow(
+            id=r.id,
+            time=_iso(r.time_unix_nano),
+            identity=r.identity,
+            action=_enum_text(record.Action.Name(r.action)),
+            outcome=_enum_text(record.Outcome.Name(r.outcome)),
+            detail=r.detail,
+            undoable=r.undoable,
+            detectors=tuple(
+                HistoryDetector(
+                    d.name,
+                    d.phase_before,
+                    _finite(d.threshold_before),
+                    d.cdd_before,
+                    _finite(d.threshold_after),
+                    d.phase_after or None,
+                )
+                for d in r.detectors
+            ),
+        )
+        for r in reply.records
+    ]
+
+
+def history_from_entries(entries: Sequence[HistoryEntry]) -> list[HistoryRow]:
+    """Rows from the audit file of a stopped server (`gearwatch.server.audit.resolve_history`)."""
+    rows = []
+    for item in entries:
+        e = item.entry
+        detectors = []
+        for d in e.detectors:
+            after = item.after.get(d.name)
+            detectors.append(
+                HistoryDetector(
+                    d.name,
+                    d.phase,
+                    d.threshold,
+                    d.cdd,
+                    None if after is None else after.threshold,
+                    None if after is None else after.phase,
+                )
+            )
+        rows.append(
+            HistoryRow(
+                e.id,
+                _iso(e.time_unix_nano),
+                e.identity,
+                e.action.value,
+                e.outcome.value,
+                e.detail,
+                e.undoable,
+                tuple(detectors),
+            )
+        )
+    return rows
+
+
+def snapshots(row: AssetRow | None) -> tuple[DetectorSnapshot, ...]:
+    """The asset's detectors now, as the audit trail notes them (none if unknown or forgotten)."""
+    if row is None or row.detectors is None:
+        return ()
+    return tuple(DetectorSnapshot(d.name, d.phase, d.threshold, d.cdd or 0) for d in row.detectors)
+
+
+def _sd(value: float | None) -> str:
+    return "?" if value is None else f"{value:.4g}"
+
+
+def print_history(asset: str, rows: Sequence[HistoryRow], kept: int, out: TextIO) -> None:
+    """Per action: number, time, action, outcome, who; then each detector's S_d before → after."""
+    if not rows:
+        print(f"{asset}: no operator action recorded", file=out)
+        return
+    print(
+        f"{asset}: {len(rows)} operator actions (the last {kept} are kept), oldest first", file=out
+    )
+    for r in rows:
+        undo = "  [undo restores the baseline it replaced]" if r.undoable else ""
+        print(
+            f"#{r.id:<5} {r.time}  {r.action:<16} {r.outcome:<11} by {r.identity}{undo}", file=out
+        )
+        if r.detail:
+            print(f"       {r.detail}", file=out)
+        for d in r.detectors:
+            after = (
+                ""
+                if d.phase_after is None
+                else f" -> S_d={_sd(d.threshold_after)} ({d.phase_after})"
+            )
+            print(
+                f"       {d.name}: S_d={_sd(d.threshold_before)} C_dd={d.cdd_before} "
+                f"({d.phase_before}){after}",
+                file=out,
+            )
+
+
+def print_history_json(rows: Sequence[HistoryRow], out: TextIO) -> None:
+    """The history as a JSON list (null for unknown values), for scripts."""
     json.dump([asdict(row) for row in rows], out, indent=2, allow_nan=False)
     out.write("\n")

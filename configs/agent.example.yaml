@@ -40,6 +40,7 @@ source:
 #   path: /run/gearwatch/daq.fifo   # (pipe only)
 #   channels: 2           # values per sampling instant
 #   channel: 0            # 0-based vibration channel
+#   load_channel: 2       # 0-based load channel: each revolution's mean is sent as its load
 #   tacho_channel: 1      # 0-based pulse channel (needs framing.fs); omit for encoder-
 #                         # clocked samples (every samples_per_rev one revolution)
 #   tacho_level: 2.5      # the pulse's rising-edge level (default: from its first 2 s)
@@ -102,6 +103,10 @@ buffer:
 # How long (seconds) the server may stay unreachable, at start or later, before the
 # agent gives up with exit status 3. null retries for ever.
 connect_timeout_seconds: 30
+
+# Seconds between summary lines in the log, and between two lines of rejected
+# frames of one reason.
+summary_interval_seconds: 60
 
 # TLS to the server (example; absent: plaintext). `ca` is the CA the server's
 # certificate must chain to (absent: the system's roots; `tls: {}` for those

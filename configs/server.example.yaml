@@ -83,6 +83,25 @@ state:
 #   refuse  - reject its frames with reason unknown_asset
 unknown_assets: accept
 
+# How many assets the server holds, and how many new ones each authenticated
+# identity (an agent box or gateway) may create. A Hello alone creates
+# nothing: an asset counts once it has committed a frame or a gap. A stream
+# over either cap is refused RESOURCE_EXHAUSTED and counted in
+# gearwatch_streams_refused_total{reason="too_many_assets"|"identity_asset_limit"}.
+# 2,000 assets make a 5.3 MB scrape rendered in 0.27 s (docs/security.md).
+admission:
+  max_assets: 2000
+  max_assets_per_identity: 100
+
+# What one asset may cost; the longest revolution the server accepts is
+# derived from it (docs/security.md, "Resource model"): the default pipeline
+# keeps about 560 bytes and stores about 395 bytes a sample, so 42,390
+# samples a revolution at these defaults.
+asset_budget:
+  memory_bytes: 67108864   # 64 MiB kept by its pipeline
+  state_bytes: 16777216    # 16 MiB of stored record
+  # max_samples_per_rev: 100000   # instead of the derived length
+
 # The pipeline of every asset without its own entry. Same layout as
 # `gearwatch replay --config`, so an offline replay computes the same thing.
 default_pipeline:
@@ -132,6 +151,11 @@ default_pipeline:
     pulse_window: 3
     pulse_max_noise: 0.1
     pulse_min_calibration: 10
+    # The agents sample on the encoder's pulses (true order sampling). Set it
+    # false for assets whose agents resample time-sampled input (a tacho or a
+    # sound card): their lag jitters by design, so the missed-pulse check is
+    # off from the start, with one log line, instead of warning per asset.
+    encoder_clocked: true
 
 # Assets with their own pipeline (example). An asset id is 1-128 letters,
 # digits and ._:- starting with a letter or digit; quote ids YAML would read

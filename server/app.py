@@ -21,17 +21,21 @@ import grpc
 from grpc_health.v1 import health
 from prometheus_client import CollectorRegistry
 
+from gearwatch.server.audit import AuditStore, audit_path_for
+from gearwatch.server.audited_admin import AuditedAdmin, peer_identity, principal_identity
 from gearwatch.server.auth import AuthInterceptor
 from gearwatch.server.config import ConfigError, ServerConfig, UnknownAssets, split_host_port
 from gearwatch.server.detector_runner import DetectorRunner
 from gearwatch.server.grpc_service import build_grpc_server, shutdown
 from gearwatch.server.ingest import Ingest
 from gearwatch.server.metrics import ServerMetrics
-from gearwatch.server.metrics_http import MetricsHttpServer, start_metrics_http
+from gearwatch.server.metrics_http import MetricsHttpServer, cannot_listen, start_metrics_http
 from gearwatch.server.pipeline import AssetPipeline
 from gearwatch.server.pipeline_config import DEFAULT_PIPELINE, PipelineConfig
 from gearwatch.server.plugin_host import PluginError, PluginHost
+from gearwatch.server.status_page import SAMPLE_SECONDS, StatusPage
 from gearwatch.server.store import SqliteStateStore
+from gearwatch.server.stream_admission import ForgettingSignals
 from gearwatch.server.tls import grpc_server_credentials, https_context
 
 __all__ = ["ServerApp", "check_pipelines", "serve_until_signalled"]
@@ -92,6 +96,9 @@ class ServerApp:
     detector_workers : int or None
         Batches whose detectors run at once; None: the configuration's
         ``detector_work.workers`` (by default one per core).
+    status_sample_seconds : float
+        Seconds between two samples of the status page at ``/`` on the
+        metrics port (`gearwatch.server.status_page`).
     """
 
     def __init__(
@@ -102,6 +109,7 @@ class ServerApp:
         host: PluginHost | None = None,
         detector_deadline: float | None = None,
         detector_workers: int | None = None,
+        status_sample_seconds: float = SAMPLE_SECONDS,
     ) -> None:
         self.config = config
         work = config.detector_work
@@ -117,6 +125,9 @@ class ServerApp:
         self._health: health.HealthServicer | None = None
         self._http: MetricsHttpServer | None = None
         self._store: SqliteStateStore | None = None
+        self._audit: AuditStore | None = None
+        self._status_seconds = status_sample_seconds
+        self.status_page: StatusPage | None = None
 
     def start(self) -> ServerApp:
         """Open the store, restore the assets, and start serving; returns ``self``."""
@@ -124,14 +135,20 @@ class ServerApp:
         check_pipelines(self.config, host)
         self._store = SqliteStateStore(self.config.state.path, exclusive=True)
         try:
+            # The operator actions' trail, under the state file's lock (gearwatch.server.audit).
+            self._audit = AuditStore(audit_path_for(self.config.state.path))
             metrics = ServerMetrics(self._registry)
             https = self.config.metrics.tls
+            self.status_page = StatusPage(
+                metrics.registry, version=metrics.version, sample_seconds=self._status_seconds
+            )
             self._http, self.metrics_port = start_metrics_http(
                 self.config.metrics.listen,
                 metrics.registry,
                 version=metrics.version,
                 tls=None if https is None else https_context(https),
                 board=metrics.collector,
+                status=self.status_page,
             )
             self.ingest = Ingest(
                 self.config,
@@ -140,19 +157,28 @@ class ServerApp:
                 host,
                 runner=DetectorRunner(self._workers),
                 deadline=self._deadline,
+                store_errors=metrics.store_failed,
             )
+            self.status_page.attach(self.ingest)
             grpc_config, tls, auth = self.config.grpc, self.config.tls, self.config.auth
-            self._grpc, self._health, self.grpc_port = build_grpc_server(
-                self.ingest,
-                self.ingest,
-                grpc_config.listen,
-                max_workers=grpc_config.max_workers,
-                max_streams=grpc_config.max_streams,
-                max_message_bytes=grpc_config.max_message_bytes,
-                credentials=None if tls is None else grpc_server_credentials(tls),
-                interceptors=() if auth is None else (AuthInterceptor(auth),),
-                hello_timeout=grpc_config.hello_timeout_seconds,
-            )
+            credentials = None if tls is None else grpc_server_credentials(tls)
+            try:
+                identify = peer_identity if auth is None else principal_identity(auth)
+                self._grpc, self._health, self.grpc_port = build_grpc_server(
+                    self.ingest,
+                    AuditedAdmin(self.ingest, self._audit, identify),
+                    grpc_config.listen,
+                    max_workers=grpc_config.max_workers,
+                    max_streams=grpc_config.max_streams,
+                    max_message_bytes=grpc_config.max_message_bytes,
+                    credentials=credentials,
+                    interceptors=() if auth is None else (AuthInterceptor(auth),),
+                    hello_timeout=grpc_config.hello_timeout_seconds,
+                    admission=self.config.admission,
+                    signals=ForgettingSignals(metrics, self.ingest.forget_uncommitted),
+                )
+            except OSError as exc:  # gRPC's text says neither the port's use nor why
+                raise cannot_listen(grpc_config.listen, "gRPC", exc) from exc
             self._grpc.start()
         except BaseException:
             self.stop(grace=0.0)
@@ -171,11 +197,16 @@ class ServerApp:
         if self._grpc is not None and self._health is not None:
             shutdown(self._grpc, self._health, grace)
             self._grpc = None
+        if self.status_page is not None:
+            self.status_page.stop()
         if self._http is not None:
             self._http.stop()
             self._http = None
         if self.ingest is not None:
             self.ingest.close()
+        if self._audit is not None:  # before the store: its lock guards the audit file too
+            self._audit.close()
+            self._audit = None
         if self._store is not None:
             self._store.close()
             self._store = None
@@ -203,7 +234,8 @@ def serve_until_signalled(app: ServerApp, *, grace: float = 10.0) -> None:
         scheme = "http" if app.config.metrics.tls is None else "https"
         print(
             f"gearwatch server: gRPC {app.config.grpc.listen} (port {app.grpc_port}), "
-            f"metrics {scheme}://{metrics_host}:{app.metrics_port}/metrics, "
+            f"metrics {scheme}://{metrics_host}:{app.metrics_port}/metrics "
+            f"(status page at /), "
             f"state {app.config.state.path}",
             flush=True,
         )

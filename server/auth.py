@@ -19,6 +19,11 @@ Admin methods, and any method added later, need ``admin: true``. Anything
 else is ``PERMISSION_DENIED``. Health checks pass unauthenticated, so load
 balancers and probes need no credential.
 
+A refused stream is counted (``gearwatch_streams_refused_total`` with reason
+``unauthenticated`` or ``permission_denied``, `report_refusals`), and the
+servicer learns a stream's identity from `AuthInterceptor.identity_of`, for
+the per-identity asset cap (`gearwatch.server.stream_admission`).
+
 The interceptor raises `UnauthenticatedError` and `PermissionDeniedError`;
 `gearwatch.server.grpc_errors.status_for` turns them into status codes, as
 it does every other error.
@@ -27,6 +32,8 @@ it does every other error.
 from __future__ import annotations
 
 import logging
+import threading
+import weakref
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, NoReturn
@@ -36,6 +43,7 @@ import grpc
 from gearwatch.common.wire import ASSET_METADATA_KEY
 from gearwatch.server.grpc_errors import PermissionDeniedError, UnauthenticatedError, status_for
 from gearwatch.server.security_config import AuthConfig, Grant
+from gearwatch.server.stream_admission import StreamRefusal
 from gearwatch.v1 import ingest_pb2
 
 __all__ = ["AuthInterceptor", "Authenticator", "Principal"]
@@ -136,6 +144,21 @@ class AuthInterceptor(grpc.ServerInterceptor):  # type: ignore[type-arg]
 
     def __init__(self, auth: AuthConfig) -> None:
         self._authenticator = Authenticator(auth)
+        self._on_refused: Callable[[StreamRefusal], None] = lambda reason: None
+        self._lock = threading.Lock()
+        self._callers: weakref.WeakKeyDictionary[grpc.ServicerContext, Principal] = (
+            weakref.WeakKeyDictionary()
+        )
+
+    def report_refusals(self, count: Callable[[StreamRefusal], None]) -> None:
+        """Call ``count`` with the reason of every stream refused here (metrics)."""
+        self._on_refused = count
+
+    def identity_of(self, context: grpc.ServicerContext) -> str | None:
+        """The identity of the stream ``context`` belongs to, once authenticated; else None."""
+        with self._lock:
+            principal = self._callers.get(context)
+        return None if principal is None else principal.identity
 
     def intercept_service(
         self,
@@ -177,14 +200,27 @@ class AuthInterceptor(grpc.ServerInterceptor):  # type: ignore[type-arg]
                 ]
                 require_assets(principal, routed)
             except (UnauthenticatedError, PermissionDeniedError) as exc:
+                self._on_refused(_refusal(exc))
                 _refuse(context, exc, "stream")
-            return behavior(_checked_hello(requests, principal, context.peer()), context)
+            with self._lock:
+                self._callers[context] = principal
+            hello = _checked_hello(requests, principal, context.peer(), self._on_refused)
+            return behavior(hello, context)
 
         return guarded
 
 
+def _refusal(exc: Exception) -> StreamRefusal:
+    if isinstance(exc, UnauthenticatedError):
+        return StreamRefusal.UNAUTHENTICATED
+    return StreamRefusal.PERMISSION_DENIED
+
+
 def _checked_hello(
-    requests: Iterator[ingest_pb2.AgentMessage], principal: Principal, peer: str
+    requests: Iterator[ingest_pb2.AgentMessage],
+    principal: Principal,
+    peer: str,
+    on_refused: Callable[[StreamRefusal], None],
 ) -> Iterator[ingest_pb2.AgentMessage]:
     """The stream's messages, the Hello's assets checked before the servicer reads it."""
     first = next(requests, None)
@@ -195,6 +231,7 @@ def _checked_hello(
             require_assets(principal, list(first.hello.assets))
         except PermissionDeniedError as exc:
             log.warning("stream from %s refused: %s", peer, exc)
+            on_refused(StreamRefusal.PERMISSION_DENIED)
             raise
         log.info(
             "stream from %s: identity %r (%s) for %s",

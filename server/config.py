@@ -20,6 +20,8 @@ from typing import Any
 
 from gearwatch.common.config_file import load_yaml
 from gearwatch.common.ids import check_asset_id, split_host_port
+from gearwatch.common.wire import MAX_SAMPLES_PER_REV, MIN_SAMPLES_PER_REV
+from gearwatch.server.budget import AssetBudget
 from gearwatch.server.detector_runner import DEFAULT_DEADLINE_SECONDS
 from gearwatch.server.pipeline_config import (
     DEFAULT_PIPELINE,
@@ -36,9 +38,13 @@ from gearwatch.server.security_config import (
 
 __all__ = [
     "DEFAULT_GRPC_LISTEN",
+    "DEFAULT_MAX_ASSETS",
+    "DEFAULT_MAX_ASSETS_PER_IDENTITY",
     "DEFAULT_METRICS_LISTEN",
     "DEFAULT_STATE_FILE",
     "OVERRIDE_KEYS",
+    "AdmissionConfig",
+    "AssetBudget",
     "ConfigError",
     "DetectorWorkConfig",
     "GrpcConfig",
@@ -86,6 +92,37 @@ class GrpcConfig:
     max_streams: int | None = None
     max_message_bytes: int = 16 * 1024 * 1024
     hello_timeout_seconds: float = 10.0
+
+
+DEFAULT_MAX_ASSETS = 2_000
+"""Assets a server holds at most (configured, stored, or created by a first valid frame).
+
+The budget is the scrape: an asset of the default pipeline exposes 34 series
+and 2.7 kB, so 2,000 make a 5.3 MB scrape of 68,000 series, rendered in 0.27 s
+from scratch (133 µs an asset measured), a thirtieth of Prometheus' default
+10 s scrape timeout; and about 0.3 GB of server memory at the measured 141 kB
+an asset.
+"""
+
+DEFAULT_MAX_ASSETS_PER_IDENTITY = 100
+"""New assets one authenticated identity may create (a grant like ``line-2-*``).
+
+An identity is one agent box or gateway: 100 gearboxes is beyond one line's,
+and a leaked token then takes at most a twentieth of the server's cap.
+"""
+
+
+@dataclass(frozen=True)
+class AdmissionConfig:
+    """Which streams and assets the server admits (`gearwatch.server.stream_admission`).
+
+    ``max_assets`` bounds the assets the server holds; ``max_assets_per_identity``
+    bounds the new assets each authenticated identity may create (assets it
+    did not create, such as configured ones, do not count against it).
+    """
+
+    max_assets: int = DEFAULT_MAX_ASSETS
+    max_assets_per_identity: int = DEFAULT_MAX_ASSETS_PER_IDENTITY
 
 
 @dataclass(frozen=True)
@@ -137,6 +174,11 @@ class ServerConfig:
         The gRPC port's TLS and its identities (``gearwatch.server.security_config``).
     detector_work : DetectorWorkConfig
         Workers and the deadline of a batch's detector work.
+    admission : AdmissionConfig
+        The asset caps, server-wide and per identity.
+    asset_budget : AssetBudget
+        What one asset may cost (``gearwatch.server.budget``): the longest
+        revolution it may take derives from it.
     """
 
     grpc: GrpcConfig = GrpcConfig()
@@ -149,6 +191,8 @@ class ServerConfig:
     tls: TlsFiles | None = None
     auth: AuthConfig | None = None
     detector_work: DetectorWorkConfig = DetectorWorkConfig()
+    admission: AdmissionConfig = AdmissionConfig()
+    asset_budget: AssetBudget = field(default_factory=AssetBudget)
 
     def pipeline_for(self, asset: str) -> PipelineConfig | None:
         """The pipeline ``asset`` runs, or None if the server refuses it."""
@@ -249,6 +293,36 @@ def _detector_work(data: Any, where: str) -> DetectorWorkConfig:
     return DetectorWorkConfig(workers=workers, deadline_seconds=deadline)
 
 
+def _admission(data: Any, where: str) -> AdmissionConfig:
+    section = _section(data, where, {"max_assets", "max_assets_per_identity"})
+    default = AdmissionConfig()
+    return AdmissionConfig(
+        max_assets=_int(section.get("max_assets", default.max_assets), f"{where}.max_assets", 1),
+        max_assets_per_identity=_int(
+            section.get("max_assets_per_identity", default.max_assets_per_identity),
+            f"{where}.max_assets_per_identity",
+            1,
+        ),
+    )
+
+
+def _bytes(section: Mapping[str, Any], key: str, default: int, where: str) -> int:
+    return _int(section.get(key, default), f"{where}.{key}", 1 << 20, 2**40)
+
+
+def _asset_budget(data: Any, where: str) -> AssetBudget:
+    section = _section(data, where, {"memory_bytes", "state_bytes", "max_samples_per_rev"})
+    default = AssetBudget()
+    spr = section.get("max_samples_per_rev")
+    return AssetBudget(
+        memory_bytes=_bytes(section, "memory_bytes", default.memory_bytes, where),
+        state_bytes=_bytes(section, "state_bytes", default.state_bytes, where),
+        max_samples_per_rev=None
+        if spr is None
+        else _int(spr, f"{where}.max_samples_per_rev", MIN_SAMPLES_PER_REV, MAX_SAMPLES_PER_REV),
+    )
+
+
 def _metrics(data: Any, where: str, base: Path) -> MetricsConfig:
     section = _section(data, where, {"listen", "tls"})
     return MetricsConfig(
@@ -298,6 +372,8 @@ _TOP_KEYS = {
     "tls",
     "auth",
     "detector_work",
+    "admission",
+    "asset_budget",
 }
 
 
@@ -317,6 +393,8 @@ def _parse(data: Any, source: str, base: Path) -> ServerConfig:
         tls=tls,
         auth=auth,
         detector_work=_detector_work(top.get("detector_work"), f"{source}: detector_work"),
+        admission=_admission(top.get("admission"), f"{source}: admission"),
+        asset_budget=_asset_budget(top.get("asset_budget"), f"{source}: asset_budget"),
     )
 
 

@@ -10,13 +10,21 @@ deadline and no other asset its slot. Python cannot stop a thread, so the
 hung one runs on with what it was given; the caller must not let it touch
 anything shared again (`gearwatch.server.ingest` gives it the asset's
 pipeline, then replaces that pipeline from the store).
+
+*Order.* Calls are taken earliest virtual deadline first: a call's place is
+the time it was queued plus its ``cost`` (its samples times
+`SECONDS_PER_SAMPLE`). A normal asset's small batch is taken before the
+pieces of long revolutions queued a little earlier, so it waits at most for
+the calls running, while a large piece waits at most its own cost beyond
+calls queued after it: nothing is starved.
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import logging
 import os
-import queue
 import threading
 import time
 from collections.abc import Callable
@@ -27,6 +35,7 @@ from typing import TypeVar
 
 __all__ = [
     "DEFAULT_DEADLINE_SECONDS",
+    "SECONDS_PER_SAMPLE",
     "DeadlineExceededError",
     "DeadlineNotStartedError",
     "DetectorRunner",
@@ -41,6 +50,10 @@ DEFAULT_DEADLINE_SECONDS = 5.0
 
 The server's default ``detector_work.deadline_seconds`` (`gearwatch.server.config`).
 """
+
+
+SECONDS_PER_SAMPLE = 1e-6
+"""The order key's cost of one sample: about five times the default pipeline's measured cost."""
 
 
 @dataclass
@@ -85,7 +98,9 @@ class DetectorRunner:
 
     def __init__(self, workers: int | None = None) -> None:
         self.workers = workers or max(2, os.cpu_count() or 1)
-        self._jobs: queue.SimpleQueue[_Job | None] = queue.SimpleQueue()
+        self._queue: list[tuple[float, int, _Job | None]] = []
+        self._order = itertools.count()
+        self._ready = threading.Condition()
         self._lock = threading.Lock()
         self.written_off = 0
         """Workers replaced because their call overran (they may still be running it)."""
@@ -99,7 +114,7 @@ class DetectorRunner:
     def _work(self) -> None:
         me = _Worker()
         while not me.retired:
-            job = self._jobs.get()
+            job = self._take()
             if job is None:
                 return
             if not job.future.set_running_or_notify_cancel():
@@ -110,8 +125,22 @@ class DetectorRunner:
             except BaseException as exc:
                 job.future.set_exception(exc)
 
-    def run(self, call: Callable[[], T], *, deadline: float) -> T:
+    def _put(self, job: _Job | None, cost: float) -> None:
+        with self._ready:
+            key = time.monotonic() + cost
+            heapq.heappush(self._queue, (key, next(self._order), job))
+            self._ready.notify()
+
+    def _take(self) -> _Job | None:
+        with self._ready:
+            while not self._queue:
+                self._ready.wait()
+            return heapq.heappop(self._queue)[2]
+
+    def run(self, call: Callable[[], T], *, deadline: float, samples: int = 0) -> T:
         """``call()`` on a worker; its result or exception, or `DeadlineExceededError`.
+
+        ``samples`` is the call's size, for its place in the queue (see *Order*).
 
         The deadline counts from when a worker takes the call up: a call
         that waited for a worker gets its whole deadline to run. One that
@@ -119,7 +148,7 @@ class DetectorRunner:
         (`DeadlineNotStartedError`: nothing of it ran).
         """
         job = _Job(call)
-        self._jobs.put(job)
+        self._put(job, samples * SECONDS_PER_SAMPLE)
         timeout = deadline
         while True:
             try:
@@ -152,4 +181,4 @@ class DetectorRunner:
                 return
             self._closed = True
         for _ in range(self.workers):
-            self._jobs.put(None)
+            self._put(None, float("inf"))

@@ -190,8 +190,9 @@ class FrameSink(Protocol):
     """What the ingest servicer hands frames to (implemented by ``gearwatch.server.ingest``).
 
     The servicer calls it from one thread per stream, so implementations must
-    be safe for concurrent calls on different assets; two streams for the same
-    asset may also overlap (an agent reconnecting before the old stream died).
+    be safe for concurrent calls on different assets. One asset has at most one
+    live stream (`gearwatch.server.stream_admission`), released only after its
+    last batch returned, so calls for one asset never overlap.
     """
 
     def open_assets(self, assets: Sequence[str]) -> dict[str, int | None]:

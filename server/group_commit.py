@@ -9,6 +9,12 @@ batch at once, as before, and a busy one commits as many assets per fsync as
 finished their batch during the previous fsync. Every caller returns only once
 its own item is durable (or raises its own error), so commit-before-ack stays
 exactly as strict as with one transaction per caller.
+
+*Bounded groups.* Items have a weight (the bytes a row writes). A leader
+writes its own item, then the waiting ones lightest first while the group
+stays within ``max_weight``; the rest wait for the next leader. So a large
+asset's commit makes another asset's wait at most the transaction under way
+and its own, however many large ones queue: they each lead their own group.
 """
 
 from __future__ import annotations
@@ -51,6 +57,11 @@ class GroupCommitter(Generic[T]):
     ----------
     write : callable
         Writes a group in one transaction (see `WriteGroup`).
+    weight : callable or None
+        An item's weight (default 0 for all).
+    max_weight : int or None
+        The most weight a group carries besides its leader's item (None:
+        no bound, every waiting item joins).
 
     Examples
     --------
@@ -61,8 +72,16 @@ class GroupCommitter(Generic[T]):
     [['a'], ['b']]
     """
 
-    def __init__(self, write: WriteGroup[T]) -> None:
+    def __init__(
+        self,
+        write: WriteGroup[T],
+        *,
+        weight: Callable[[T], int] | None = None,
+        max_weight: int | None = None,
+    ) -> None:
         self._write = write
+        self._weight = weight or (lambda _item: 0)
+        self._max_weight = max_weight
         self._queue_lock = threading.Lock()
         self._writer = threading.Lock()
         self._queue: list[_Ticket[T]] = []
@@ -80,10 +99,29 @@ class GroupCommitter(Generic[T]):
         with self._writer:
             if not ticket.done:  # no earlier leader took it: lead a group
                 with self._queue_lock:
-                    group, self._queue = self._queue, []
+                    group = self._take(ticket)
                 self._run(group)
         if ticket.error is not None:
             raise ticket.error
+
+    def _take(self, leader: _Ticket[T]) -> list[_Ticket[T]]:
+        """The leader's ticket and the lightest waiting ones within ``max_weight`` (under lock)."""
+        if self._max_weight is None:
+            group, self._queue = self._queue, []
+            return group
+        others = sorted(
+            ((self._weight(t.item), i, t) for i, t in enumerate(self._queue) if t is not leader),
+            key=lambda entry: entry[:2],
+        )
+        group, left, total = [leader], [], 0
+        for weight, _, t in others:
+            if total + weight <= self._max_weight:
+                group.append(t)
+                total += weight
+            else:
+                left.append(t)
+        self._queue = left
+        return group
 
     def _run(self, group: list[_Ticket[T]]) -> None:
         errors: list[BaseException | None]

@@ -14,13 +14,20 @@ from typing import NoReturn
 import grpc
 
 from gearwatch.server.baseline import BaselineError
-from gearwatch.server.frames import ProtocolError
+from gearwatch.server.frames import ProtocolError, Rejection
+from gearwatch.server.store_file import StoreFullError
 
 __all__ = [
     "AssetNotFoundError",
+    "AssetStreamingError",
+    "DataLossError",
     "FailedPreconditionError",
+    "FramesRefusedError",
+    "LengthConflictError",
+    "OverBudgetError",
     "PermissionDeniedError",
     "ShuttingDownError",
+    "TooManyAssetsError",
     "TooManyStreamsError",
     "UnauthenticatedError",
     "abort_with",
@@ -38,12 +45,24 @@ class TooManyStreamsError(Exception):
     """The server has no thread left for another stream (backpressure)."""
 
 
+class TooManyAssetsError(Exception):
+    """A Hello would create an asset beyond the server's or its identity's asset cap."""
+
+
+class AssetStreamingError(Exception):
+    """A Hello names an asset that already has a live stream (one stream per asset)."""
+
+
 class AssetNotFoundError(LookupError):
     """An admin call names an asset the server does not know."""
 
 
 class FailedPreconditionError(Exception):
     """An admin call the asset is not ready for (the message says why and what to do)."""
+
+
+class DataLossError(Exception):
+    """Kept data (the audit trail, ``gearwatch.server.audit``) is damaged; the message names it."""
 
 
 class UnauthenticatedError(Exception):
@@ -54,21 +73,55 @@ class PermissionDeniedError(Exception):
     """The caller lacks the right: another asset, or admin (``gearwatch.server.auth``)."""
 
 
+class FramesRefusedError(Exception):
+    """Frames of one asset the sink refused whole, before any of them touched its state.
+
+    ``rejections`` says why, frame by frame: the servicer puts them in the
+    batch's Ack (and counts them) like the validator's own, and the stream
+    goes on. Where it does not catch this, `status_for` ends the stream
+    with the subclass's code, so nothing of them is ever acknowledged.
+    """
+
+    def __init__(self, message: str, rejections: tuple[Rejection, ...]) -> None:
+        super().__init__(message)
+        self.rejections = rejections
+
+
+class LengthConflictError(FramesRefusedError):
+    """Another stream fixed the new asset's revolution length first (``wrong_length``).
+
+    Retryable: on its next stream the agent is told the established length
+    and these frames are rejected ``wrong_length`` in an Ack.
+    """
+
+
+class OverBudgetError(FramesRefusedError):
+    """The frames' revolution length is above what the asset's resource budget allows."""
+
+
 def status_for(exc: BaseException) -> tuple[grpc.StatusCode, str]:
     """The status code and client-facing message for an exception raised by a handler.
 
     The single place that decides what a client sees: malformed input is
-    ``INVALID_ARGUMENT`` with its reason, a draining server ``UNAVAILABLE`` (the
+    ``INVALID_ARGUMENT`` with its reason, a draining server, a full state disk
+    or a lost race for a new asset's length ``UNAVAILABLE`` with the reason (the
     agent retries), no room ``RESOURCE_EXHAUSTED`` (retried with backoff), and
     anything unexpected ``INTERNAL`` with only an id to find the logged traceback.
     """
-    if isinstance(exc, ProtocolError | BaselineError):
+    if isinstance(exc, ProtocolError | BaselineError | OverBudgetError):
         return grpc.StatusCode.INVALID_ARGUMENT, str(exc)
+    if isinstance(exc, LengthConflictError):
+        return grpc.StatusCode.UNAVAILABLE, str(exc)
+    if isinstance(exc, StoreFullError):  # the server's own paths stay in its log
+        return grpc.StatusCode.UNAVAILABLE, (
+            "the server's state store disk is full: nothing of this batch was stored; "
+            "retrying (the server's operator must free space)"
+        )
     if isinstance(exc, FailedPreconditionError):
         return grpc.StatusCode.FAILED_PRECONDITION, str(exc)
     if isinstance(exc, ShuttingDownError):
         return grpc.StatusCode.UNAVAILABLE, "server is shutting down"
-    if isinstance(exc, TooManyStreamsError):
+    if isinstance(exc, TooManyStreamsError | TooManyAssetsError | AssetStreamingError):
         return grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc)
     if isinstance(exc, AssetNotFoundError):
         return grpc.StatusCode.NOT_FOUND, str(exc)
@@ -76,6 +129,8 @@ def status_for(exc: BaseException) -> tuple[grpc.StatusCode, str]:
         return grpc.StatusCode.UNAUTHENTICATED, str(exc)
     if isinstance(exc, PermissionDeniedError):
         return grpc.StatusCode.PERMISSION_DENIED, str(exc)
+    if isinstance(exc, DataLossError):
+        return grpc.StatusCode.DATA_LOSS, str(exc)
     return grpc.StatusCode.INTERNAL, "internal server error"
 
 

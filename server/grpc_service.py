@@ -23,8 +23,9 @@ import logging
 import os
 import threading
 import weakref
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent import futures
+from dataclasses import dataclass, replace
 from typing import Any
 
 import grpc
@@ -32,19 +33,35 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import HealthServicer
 
 from gearwatch.common.wire import ASSET_METADATA_KEY
+from gearwatch.server.ack_budget import check_batch_fits, fit_rejections
 from gearwatch.server.admin_service import AdminHandler, AdminServicer, admin_rpc_handler
+from gearwatch.server.auth import AuthInterceptor
+from gearwatch.server.config import AdmissionConfig
 from gearwatch.server.frames import (
     PROTOCOL_VERSION,
     FrameSink,
+    HelloInfo,
     ProtocolError,
     Rejection,
+    RejectReason,
     StreamValidator,
     ValidFrame,
     parse_hello,
 )
-from gearwatch.server.gaps import apply_gaps
-from gearwatch.server.grpc_errors import ShuttingDownError, TooManyStreamsError, abort_with
+from gearwatch.server.gaps import commit_gaps, plan_gaps
+from gearwatch.server.grpc_errors import (
+    FramesRefusedError,
+    ShuttingDownError,
+    TooManyStreamsError,
+    abort_with,
+)
 from gearwatch.server.health import ServedHealth
+from gearwatch.server.stream_admission import (
+    AdmissionSignals,
+    Lease,
+    StreamAdmission,
+    StreamRefusal,
+)
 from gearwatch.v1 import ingest_pb2
 
 __all__ = [
@@ -75,9 +92,13 @@ UNARY_RESERVE = 4
 """Pool threads kept back from streams so health checks and admin calls still answer."""
 
 KEEPALIVE_OPTIONS: tuple[tuple[str, int], ...] = (
-    # The server pings an idle agent every 60 s and drops it after 20 s of silence.
-    ("grpc.keepalive_time_ms", 60_000),
-    ("grpc.keepalive_timeout_ms", 20_000),
+    # The server pings every agent every 20 s and drops one silent for 10 s more:
+    # a dead (half-open) connection frees its asset within 30 s, so an agent that
+    # reconnects meanwhile is refused `asset_streaming` for 30 s at most
+    # (gearwatch.server.stream_admission). Pings go out on an idle stream too.
+    ("grpc.keepalive_time_ms", 20_000),
+    ("grpc.keepalive_timeout_ms", 10_000),
+    ("grpc.http2.max_pings_without_data", 0),
     # Agents ping every 20 s (gearwatch.agent.transport.KEEPALIVE_OPTIONS) even when
     # no data flows; accepting pings 10 s apart leaves a factor of two before the
     # server would answer them with GOAWAY (too_many_pings). The key is gRPC's
@@ -113,6 +134,34 @@ def _end_silent_stream(context: grpc.ServicerContext, peer: str, seconds: float)
     context.cancel()  # type: ignore[no-untyped-call]  # grpc's stubs leave it untyped
 
 
+@dataclass
+class _Stream:
+    """One admitted stream: its Hello, its assets' positions, their lease, its caller."""
+
+    hello: HelloInfo
+    committed: dict[str, int | None]
+    lease: Lease
+    validator: StreamValidator
+    identity: str | None = None
+
+    def counted(self, rejection: Rejection) -> Rejection:
+        """``rejection`` as the sink counts it: under an asset that exists and is the caller's.
+
+        A frame for an asset outside the Hello counts under the stream's own
+        (first) asset, never the claimed one: a token bound to ``mine`` must not
+        raise ``gb1``'s counter. A frame of an asset that does not exist yet
+        counts under ``_unknown``, so a Hello and bad frames create no series.
+        """
+        asset = rejection.asset
+        if rejection.reason is RejectReason.ASSET_NOT_IN_HELLO:
+            asset = self.hello.assets[0]
+        if asset in self.lease.new:
+            asset = "_unknown"
+        if asset == rejection.asset:
+            return rejection
+        return replace(rejection, asset=asset, message=f"{rejection.asset}: {rejection.message}")
+
+
 def _metadata_asset(context: grpc.ServicerContext) -> str | None:
     for key, value in context.invocation_metadata():
         if key == ASSET_METADATA_KEY:
@@ -139,7 +188,8 @@ class IngestServicer:
         Concurrent streams; one more is refused ``RESOURCE_EXHAUSTED`` at once
         instead of waiting for a pool thread that may never come.
     max_message_bytes : int
-        The server's message limit, told to agents in the Welcome.
+        The server's message limit, told to agents in the Welcome; no Ack
+        exceeds it (`gearwatch.server.ack_budget`).
     hello_timeout : float
         Seconds a new stream may take to send its Hello before it is ended
         DEADLINE_EXCEEDED (it holds a slot meanwhile).
@@ -151,6 +201,12 @@ class IngestServicer:
         at 1,000 assets). Waiting streams keep their place and their
         connection. The sink gates its detector work the same way
         (`gearwatch.server.ingest.Ingest`).
+    admission : StreamAdmission or None
+        The asset caps and the one-stream-per-asset rule; None admits under
+        the default caps with no asset existing beforehand.
+    identity_of : callable or None
+        The authenticated identity of a call (`AuthInterceptor.identity_of`),
+        for the per-identity asset cap; None: no identities.
     """
 
     def __init__(
@@ -161,6 +217,8 @@ class IngestServicer:
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         max_concurrent_batches: int | None = None,
         hello_timeout: float = DEFAULT_HELLO_TIMEOUT_SECONDS,
+        admission: StreamAdmission | None = None,
+        identity_of: Callable[[grpc.ServicerContext], str | None] | None = None,
     ) -> None:
         self._sink = sink
         self._hello_timeout = hello_timeout
@@ -170,6 +228,12 @@ class IngestServicer:
         self._slots = threading.BoundedSemaphore(max_streams)
         self._max_streams = max_streams
         self._draining = threading.Event()
+        defaults = AdmissionConfig()
+        self._admission = admission or StreamAdmission(
+            max_assets=defaults.max_assets,
+            max_assets_per_identity=defaults.max_assets_per_identity,
+        )
+        self._identity_of = identity_of or (lambda context: None)
 
     def drain(self) -> None:
         """Refuse new streams and end open ones after their current batch (UNAVAILABLE)."""
@@ -184,6 +248,7 @@ class IngestServicer:
             if self._draining.is_set():
                 raise ShuttingDownError
             if not self._slots.acquire(blocking=False):
+                self._admission.refused(StreamRefusal.TOO_MANY_STREAMS)
                 raise TooManyStreamsError(f"server is at its limit of {self._max_streams} streams")
             try:
                 self._sink.agent_connected(1)
@@ -204,17 +269,56 @@ class IngestServicer:
         first = self._first_message(requests, context)
         if first is None:
             return
-        hello = parse_hello(first, _metadata_asset(context))
+        try:
+            hello = parse_hello(first, _metadata_asset(context))
+        except ProtocolError:
+            self._admission.refused(StreamRefusal.BAD_HELLO)
+            raise
+        identity = self._identity_of(context)
+        lease = self._admission.admit(hello.assets, identity)
+        context.add_callback(lease.release)  # a call cancelled mid-batch: freed after the batch
+        try:
+            stream = self._open(hello, lease, identity, context)
+            yield self._welcome(stream)
+            for message in requests:
+                if message.WhichOneof("kind") != "batch":
+                    raise ProtocolError(
+                        "after the Hello, a stream carries only FrameBatch messages"
+                    )
+                yield self._batch(message.batch, stream)
+                if self._draining.is_set():
+                    raise ShuttingDownError
+        finally:
+            lease.release()
+
+    def _open(
+        self,
+        hello: HelloInfo,
+        lease: Lease,
+        identity: str | None,
+        context: grpc.ServicerContext,
+    ) -> _Stream:
+        """Open the admitted assets at the sink; those it refuses are counted and let go."""
         opened = self._sink.open_assets(hello.assets)
         committed = {asset: opened[asset] for asset in hello.assets if asset in opened}
+        refused = [a for a in hello.assets if a not in committed]
+        if refused:
+            self._admission.refused(StreamRefusal.UNKNOWN_ASSET, len(refused))
+            lease.drop(refused)
         log.info(
-            "agent %r (%s) streams %s; refused %s",
+            "agent %r (%s%s) streams %s; refused %s",
             hello.agent_id,
             context.peer(),
+            "" if identity is None else f", identity {identity!r}",
             sorted(committed),
-            sorted(set(hello.assets) - set(committed)),
+            refused,
         )
-        yield ingest_pb2.ServerMessage(
+        validator = StreamValidator(hello.assets, committed, self._sink.samples_per_rev)
+        return _Stream(hello, committed, lease, validator, identity)
+
+    def _welcome(self, stream: _Stream) -> ingest_pb2.ServerMessage:
+        hello, committed = stream.hello, stream.committed
+        return ingest_pb2.ServerMessage(
             welcome=ingest_pb2.Welcome(
                 positions=[_position(a, c) for a, c in committed.items()],
                 refused_assets=[a for a in hello.assets if a not in committed],
@@ -222,21 +326,19 @@ class IngestServicer:
                 max_message_bytes=self._max_message_bytes,
             )
         )
-        validator = StreamValidator(hello.assets, committed, self._sink.samples_per_rev)
-        for message in requests:
-            if message.WhichOneof("kind") != "batch":
-                raise ProtocolError("after the Hello, a stream carries only FrameBatch messages")
-            yield self._batch(message.batch, validator, committed)
-            if self._draining.is_set():
-                raise ShuttingDownError
 
     def _first_message(
         self, requests: Iterator[ingest_pb2.AgentMessage], context: grpc.ServicerContext
     ) -> ingest_pb2.AgentMessage | None:
         """The stream's first message, or None if it ended (or sent nothing in time)."""
-        timer = threading.Timer(
-            self._hello_timeout, _end_silent_stream, (context, context.peer(), self._hello_timeout)
-        )
+        expired = threading.Event()
+
+        def expire() -> None:
+            expired.set()
+            self._admission.refused(StreamRefusal.NO_HELLO)
+            _end_silent_stream(context, context.peer(), self._hello_timeout)
+
+        timer = threading.Timer(self._hello_timeout, expire)
         timer.daemon = True
         timer.start()
         try:
@@ -244,54 +346,82 @@ class IngestServicer:
         finally:
             timer.cancel()
 
-    def _batch(
-        self,
-        batch: ingest_pb2.FrameBatch,
-        validator: StreamValidator,
-        committed: dict[str, int | None],
-    ) -> ingest_pb2.ServerMessage:
-        """Validate, apply per asset, and answer; the Ack leaves only after every apply.
+    def _batch(self, batch: ingest_pb2.FrameBatch, stream: _Stream) -> ingest_pb2.ServerMessage:
+        """Check the whole batch, then apply it per asset, then answer; the Ack leaves last.
 
-        Validation runs under the batch gate; the sink gates its own detector
-        work and waits for its commit outside any gate (`Ingest.apply`), so
-        batches waiting for one group commit do not hold slots.
+        Nothing is committed before the whole batch passed its checks (gaps,
+        frames, the worst-case size of its Ack), so a refused batch leaves no
+        trace. Validation runs under the batch gate; the sink gates its own
+        detector work and waits for its commit outside any gate
+        (`Ingest.apply`), so batches waiting for one group commit hold no slot.
+        Frames the sink refuses whole (`FramesRefusedError`) are rejected in
+        the Ack like the validator's, and never acknowledged.
         """
         with self._working:
-            groups, rejections, touched = self._validate(batch, validator, committed)
-        for asset, frames in groups.items():
-            position = self._sink.apply(asset, frames)
-            if position >= 0:  # a sink that committed nothing may answer -1
-                committed[asset] = position
-                validator.advance(asset, position)
+            planned, groups, rejections = self._validate(batch, stream)
+        touched: dict[str, None] = {}
+        with stream.lease.working():
+            for asset in commit_gaps(planned, stream.committed, self._sink):
+                touched[asset] = None
+                stream.lease.created(asset)
+            for asset, frames in groups.items():
+                rejections.extend(self._apply(asset, frames, stream))
+        for frame in batch.frames:
+            if frame.asset in stream.committed:
+                touched[frame.asset] = None
+        wire, left_out = fit_rejections(rejections, list(touched), self._max_message_bytes)
+        if left_out:
+            log.info(
+                "stream of %s: %d of %d rejection messages left out of the Ack to fit %d bytes",
+                stream.hello.assets[0],
+                left_out,
+                len(rejections),
+                self._max_message_bytes,
+            )
         return ingest_pb2.ServerMessage(
             ack=ingest_pb2.Ack(
-                committed=[_position(a, committed[a]) for a in touched],
-                rejections=[r.to_proto() for r in rejections],
+                committed=[_position(a, stream.committed[a]) for a in touched],
+                rejections=wire,
             )
         )
 
+    def _apply(self, asset: str, frames: list[ValidFrame], stream: _Stream) -> list[Rejection]:
+        """Apply one asset's frames; the rejections of frames the sink refused whole."""
+        try:
+            position = self._sink.apply(asset, frames)
+        except FramesRefusedError as exc:
+            log.info("asset %s: %d frames refused by the sink: %s", asset, len(frames), exc)
+            for rejection in exc.rejections:
+                self._sink.reject(stream.counted(rejection))
+            return list(exc.rejections)
+        if position >= 0:  # a sink that committed nothing may answer -1
+            stream.committed[asset] = position
+            stream.validator.advance(asset, position)
+            stream.lease.created(asset)
+        return []
+
     def _validate(
-        self,
-        batch: ingest_pb2.FrameBatch,
-        validator: StreamValidator,
-        committed: dict[str, int | None],
-    ) -> tuple[dict[str, list[ValidFrame]], list[Rejection], dict[str, None]]:
-        """The batch's valid frames by asset, its rejections, and the assets its Ack reports."""
+        self, batch: ingest_pb2.FrameBatch, stream: _Stream
+    ) -> tuple[list[tuple[ingest_pb2.Gap, str]], dict[str, list[ValidFrame]], list[Rejection]]:
+        """The batch's gaps (checked), its valid frames by asset, and its rejections.
+
+        Raises `ProtocolError` for a malformed gap or a batch whose Ack could
+        not fit the message limit, before anything is applied.
+        """
+        validator = stream.validator
         validator.begin_batch()
+        frames = batch.frames
+        check_batch_fits(frames, list(stream.committed), self._max_message_bytes)
+        planned = plan_gaps(batch.gaps, dict(stream.committed), validator)
         groups: dict[str, list[ValidFrame]] = {}
         rejections: list[Rejection] = []
-        # Gaps lie below the batch's frames: they are committed first (gearwatch.server.gaps).
-        touched = dict.fromkeys(apply_gaps(batch.gaps, committed, self._sink, validator))
-        frames = batch.frames
-        for frame, result in zip(frames, validator.check_batch(frames), strict=True):
+        for result in validator.check_batch(frames):
             if isinstance(result, Rejection):
                 rejections.append(result)
-                self._sink.reject(result)
+                self._sink.reject(stream.counted(result))
             else:
                 groups.setdefault(result.asset, []).append(result)
-            if frame.asset in committed:
-                touched[frame.asset] = None
-        return groups, rejections, touched
+        return planned, groups, rejections
 
 
 def _handlers(
@@ -340,6 +470,8 @@ def build_grpc_server(
     credentials: grpc.ServerCredentials | None = None,
     interceptors: Sequence[grpc.ServerInterceptor[Any, Any]] = (),
     hello_timeout: float = DEFAULT_HELLO_TIMEOUT_SECONDS,
+    admission: AdmissionConfig | None = None,
+    signals: AdmissionSignals | None = None,
 ) -> tuple[grpc.Server, HealthServicer, int]:
     """Build the gRPC server with Ingest, Admin and health, bound to ``listen`` but not started.
 
@@ -365,6 +497,14 @@ def build_grpc_server(
         Run before every handler (``gearwatch.server.auth.AuthInterceptor``).
     hello_timeout : float
         Seconds a new stream may wait before its Hello (`IngestServicer`).
+    admission : AdmissionConfig or None
+        The asset caps (`gearwatch.server.stream_admission`); None: the defaults.
+        The assets ``admin.status()`` lists when the server is built exist
+        already (configured and stored ones).
+    signals : AdmissionSignals or None
+        Where refused streams and per-asset connections are reported
+        (``gearwatch.server.metrics.ServerMetrics``); an `AuthInterceptor`
+        among ``interceptors`` reports its refusals there too.
 
     Returns
     -------
@@ -384,11 +524,23 @@ def build_grpc_server(
             f"max_streams must be in 1..{max_workers - UNARY_RESERVE} "
             f"(max_workers - {UNARY_RESERVE}), got {streams}"
         )
+    caps = admission or AdmissionConfig()
+    admitting = StreamAdmission(
+        max_assets=caps.max_assets,
+        max_assets_per_identity=caps.max_assets_per_identity,
+        existing=[row.asset for row in admin.status()],
+        signals=signals,
+    )
+    auth = [i for i in interceptors if isinstance(i, AuthInterceptor)]
+    for interceptor in auth:
+        interceptor.report_refusals(admitting.refused)
     ingest = IngestServicer(
         sink,
         max_streams=streams,
         max_message_bytes=max_message_bytes,
         hello_timeout=hello_timeout,
+        admission=admitting,
+        identity_of=auth[0].identity_of if auth else None,
     )
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="gearwatch-grpc"),

@@ -9,7 +9,16 @@ A block is committed (pipeline state and highest sequence number in one
 transaction) before `apply` returns, and the servicer acknowledges only after
 that. If the commit fails, the asset's pipeline is reloaded from the last
 committed state, so memory never runs ahead of the disk: the agent resends
-and the revolutions are applied once.
+and the revolutions are applied once. A full disk fails the commit with
+`StoreFullError` (UNAVAILABLE to the agent, which retries), counted and
+logged once per episode (`gearwatch.server.store_errors`).
+
+Before frames reach the pipeline, their revolution length is checked under
+the asset's lock (`gearwatch.server.length_guard`): the asset's own, or for a
+new asset one within its resource budget (`gearwatch.server.budget`); the
+first batch committed fixes it. The detector work runs in pieces of bounded
+size on the shared workers (`gearwatch.server.batch_work`), so no asset's
+long revolutions hold another's batch for more than a piece.
 
 What is committed is one `gearwatch.server.state.AssetState` per asset. On
 start, every stored asset is checked against its configured detectors: a
@@ -26,16 +35,20 @@ from __future__ import annotations
 
 import functools
 import logging
-import threading
 import time
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
-
-import numpy as np
+from collections.abc import Callable, Sequence
+from typing import TypeVar
 
 from gearwatch.plugins.detector import Phase
 from gearwatch.server.admin_service import AssetStatusData, DetectorStatusData
-from gearwatch.server.baseline import decode_baseline, restore_baseline
+from gearwatch.server.baseline import (
+    BaselineError,
+    capture_baseline,
+    decode_baseline,
+    encode_baseline,
+    restore_baseline,
+)
+from gearwatch.server.batch_work import Computed, pieces, process_last_piece, process_piece
 from gearwatch.server.config import ServerConfig
 from gearwatch.server.detector_runner import (
     DEFAULT_DEADLINE_SECONDS,
@@ -46,48 +59,26 @@ from gearwatch.server.detector_runner import (
 from gearwatch.server.evidence import EvidenceStore
 from gearwatch.server.frames import Rejection, ValidFrame
 from gearwatch.server.grpc_errors import AssetNotFoundError, FailedPreconditionError
+from gearwatch.server.length_guard import LengthGuard
 from gearwatch.server.metrics import ServerMetrics
-from gearwatch.server.pipeline import AssetPipeline, OperatingValues, Scored
+from gearwatch.server.pipeline import AssetPipeline, Scored
 from gearwatch.server.plugin_host import PluginHost
+from gearwatch.server.served_assets import ServedAsset, ServedAssets
 from gearwatch.server.state import (
     AssetState,
     LatestResult,
-    SlotIdentity,
     StateMismatchError,
     capture,
     identify_pipeline,
-    mismatches,
 )
-from gearwatch.server.store import AssetRecord, StateStore
+from gearwatch.server.store import StateStore
+from gearwatch.server.store_errors import StoreErrorLog
 
 __all__ = ["Ingest"]
 
 log = logging.getLogger(__name__)
 
-
-@dataclass
-class _Asset:
-    """One served asset: its pipeline, position and lock."""
-
-    name: str
-    pipeline: AssetPipeline
-    identities: tuple[SlotIdentity, ...]
-    last_sequence: int | None
-    samples_per_rev: int | None
-    last_timestamp: float | None
-    lock: threading.Lock
-    latest: dict[str, LatestResult] = field(default_factory=dict)
-    """Each monitoring detector's last cdd, score, threshold and residual variance (stored too)."""
-
-    def record(self) -> AssetState:
-        """The record to commit for the asset as it is now."""
-        return capture(
-            self.pipeline,
-            self.identities,
-            latest=self.latest,
-            samples_per_rev=self.samples_per_rev,
-            last_timestamp=self.last_timestamp,
-        )
+_T = TypeVar("_T")
 
 
 class Ingest:
@@ -116,6 +107,12 @@ class Ingest:
         restarts or the asset re-learns); the asset's pipeline is restored
         from its last commit and the batch runs again without it, so the
         batch is acknowledged after one deadline and no other asset waits.
+        A batch's work runs in pieces of bounded size
+        (`gearwatch.server.batch_work`), each with this deadline.
+    store_errors : callable or None
+        Called with the reason of every failed commit (``disk_full`` or
+        ``other``): the ``inc`` of ``gearwatch_store_errors_total{reason}``
+        (`gearwatch.server.store_errors`).
     """
 
     def __init__(
@@ -127,99 +124,34 @@ class Ingest:
         *,
         runner: DetectorRunner | None = None,
         deadline: float = DEFAULT_DEADLINE_SECONDS,
+        store_errors: Callable[[str], None] | None = None,
     ) -> None:
         self._config = config
+        self._lengths = LengthGuard(
+            config.asset_budget,
+            host,
+            functools.partial(self._runner_call, deadline=deadline),
+        )
+        self._store_errors = StoreErrorLog(store_errors)
         self._runner = runner or DetectorRunner()
         self._deadline = deadline
         self._store = store
         self._metrics = metrics
         self._host = host
         self._evidence = EvidenceStore()  # in memory only: gearwatch.server.evidence
-        self._assets: dict[str, _Asset] = {}
-        self._registry_lock = threading.Lock()
+        self._served = ServedAssets(config, store, metrics, host)
         refused: list[StateMismatchError] = []
         for asset in sorted(set(config.assets) | set(store.assets())):
             if config.pipeline_for(asset) is not None:
                 try:
-                    self._asset(asset)
+                    self._served.get(asset)
                 except StateMismatchError as exc:
                     refused.append(exc)
         if refused:
             raise StateMismatchError(config.state.path, [p for e in refused for p in e.problems])
 
-    # -- loading -------------------------------------------------------------------
-
-    def _asset(self, name: str) -> _Asset | None:
-        """The served asset ``name``, loading it from the store on first use."""
-        with self._registry_lock:
-            asset = self._assets.get(name)
-            if asset is not None:
-                return asset
-            pipeline_config = self._config.pipeline_for(name)
-            if pipeline_config is None:
-                return None
-            asset = self._load(name, self._store.load(name))
-            self._assets[name] = asset
-        self._metrics.board.ensure_asset(
-            name,
-            [s.name for s in asset.pipeline.slots],
-            revolutions=asset.pipeline.revolutions,
-            last_timestamp=asset.last_timestamp,
-        )
-        latest = {name: asdict(value) for name, value in asset.latest.items()}
-        self._metrics.board.restore(name, latest, asset.pipeline.slots)
-        return asset
-
-    def _load(self, name: str, record: AssetRecord | None) -> _Asset:
-        """The asset ``name`` from its stored record; `StateMismatchError` if it does not fit."""
-        pipeline_config = self._config.pipeline_for(name)
-        assert pipeline_config is not None
-        pipeline = AssetPipeline(name, pipeline_config, self._host)
-        identities = identify_pipeline(pipeline, self._host.registrations())
-        state = None if record is None else record.state
-        if record is not None:
-            pipeline.revolutions = record.revolutions
-        if state is not None:
-            problems = mismatches(state, identities)
-            if problems:
-                raise StateMismatchError(self._config.state.path, problems)
-            self._warn_on_plugin_versions(state, identities)
-            pipeline.restore_state(state.pipeline_state())
-            log.info(
-                "asset %s: restored (%s, %d revolutions)",
-                name,
-                pipeline.phase.value,
-                pipeline.revolutions,
-            )
-        restored = {s.name for s in pipeline.slots if s.detector.phase is Phase.MONITORING}
-        return _Asset(
-            name=name,
-            pipeline=pipeline,
-            identities=identities,
-            last_sequence=None if record is None else record.last_sequence,
-            samples_per_rev=None if state is None else state.samples_per_rev,
-            last_timestamp=None if state is None else state.last_timestamp,
-            lock=threading.Lock(),
-            latest={}
-            if state is None
-            else {k: v for k, v in state.latest().items() if k in restored},
-        )
-
-    def _warn_on_plugin_versions(
-        self, state: AssetState, identities: Sequence[SlotIdentity]
-    ) -> None:
-        for identity in identities:
-            stored = state.slot(identity.name)
-            if stored is not None and stored.plugin_version != identity.plugin_version:
-                log.warning(
-                    "asset %s: detector %s was learned with plugin %s version %s, now %s "
-                    "(same parameters: the baseline is kept)",
-                    state.asset,
-                    identity.name,
-                    identity.plugin,
-                    stored.plugin_version,
-                    identity.plugin_version,
-                )
+    def _runner_call(self, call: Callable[[], _T], *, deadline: float) -> _T:
+        return self._runner.run(call, deadline=deadline)
 
     def close(self) -> None:
         """Stop the detector workers once their current batch is done (the server stops)."""
@@ -231,7 +163,7 @@ class Ingest:
         """Last committed sequence per served asset; refused assets are left out."""
         positions: dict[str, int | None] = {}
         for name in assets:
-            asset = self._asset(name)
+            asset = self._served.get(name)
             if asset is None:
                 log.warning("asset %s refused: not configured and unknown assets are refused", name)
                 continue
@@ -239,9 +171,13 @@ class Ingest:
                 positions[name] = asset.last_sequence
         return positions
 
+    def forget_uncommitted(self, asset: str) -> None:
+        """Forget an asset whose stream ended with nothing committed (`ServedAssets`)."""
+        self._served.forget_uncommitted(asset)
+
     def samples_per_rev(self, asset: str) -> int | None:
         """The revolution length the asset's detectors were started on, if known."""
-        served = self._assets.get(asset)
+        served = self._served.peek(asset)
         return None if served is None else served.samples_per_rev
 
     def apply(self, asset: str, frames: Sequence[ValidFrame]) -> int:
@@ -250,11 +186,15 @@ class Ingest:
         Frames whose sequence number is already committed are skipped (a
         resend after a lost ack), so each revolution changes state once.
         """
-        served = self._asset(asset)
+        served = self._served.get(asset)
         if served is None:
             raise KeyError(f"asset {asset!r} is not served")
         started = time.monotonic()
         with served.lock:
+            # The length first: a frame of another length is not one already committed.
+            pipeline_config = self._config.pipeline_for(asset)
+            assert pipeline_config is not None
+            self._lengths.check(asset, served.samples_per_rev, pipeline_config, frames)
             fresh = [
                 f
                 for f in frames
@@ -262,55 +202,96 @@ class Ingest:
             ]
             if not fresh:
                 return served.last_sequence if served.last_sequence is not None else -1
-            last = fresh[-1]
-            try:
-                done = self._run_detectors(served, fresh)
-                self._store.commit(asset, last.sequence, done.state, served.pipeline.revolutions)
-            except Exception:
-                log.exception("asset %s: batch not committed; reloading the committed state", asset)
-                self._reload(served)
-                raise
-            served.latest = done.latest
-            served.samples_per_rev = done.state.samples_per_rev
-            served.last_timestamp = last.timestamp
-            served.last_sequence = last.sequence
-            scored = done.scored
-            self._evidence.observe(asset, served.pipeline, scored, fresh)
-            self._metrics.board.record(
-                asset, scored, served.pipeline.slots, served.pipeline.revolutions, last.timestamp
-            )
-            faults = served.pipeline.last_faults
-            if faults is not None and faults.faulty:
-                self._metrics.board.sensor_faults(asset, faults.counts())
+            done = self._commit_batch(served, fresh)
+            self._applied(served, done, fresh)
         self._metrics.observe_latency(time.monotonic() - started)
-        return last.sequence
+        return fresh[-1].sequence
 
-    def _run_detectors(self, served: _Asset, fresh: Sequence[ValidFrame]) -> _Computed:
-        """The batch's results and record, computed on a runner worker within the deadline.
+    def _commit_batch(self, served: ServedAsset, fresh: Sequence[ValidFrame]) -> Computed:
+        """Run the detectors and commit; on failure the committed state is reloaded."""
+        try:
+            done = self._run_detectors(served, fresh)
+            self._commit(served.name, fresh[-1].sequence, done.state, served.pipeline.revolutions)
+        except Exception:
+            self._reload(served)
+            raise
+        return done
+
+    def _commit(self, asset: str, sequence: int, state: AssetState, revolutions: int) -> None:
+        """`StateStore.commit`, its failures counted and logged once per episode."""
+        try:
+            self._store.commit(asset, sequence, state, revolutions)
+        except Exception as exc:
+            self._store_errors.failed(asset, exc)
+            raise
+        self._store_errors.succeeded()
+
+    def _applied(self, served: ServedAsset, done: Computed, fresh: Sequence[ValidFrame]) -> None:
+        """Memory, evidence and metrics after the batch's commit (under the asset's lock)."""
+        last = fresh[-1]
+        served.latest = done.latest
+        served.samples_per_rev = done.state.samples_per_rev
+        served.last_timestamp = last.timestamp
+        served.last_sequence = last.sequence
+        self._evidence.observe(served.name, served.pipeline, done.scored, fresh)
+        slots, revolutions = served.pipeline.slots, served.pipeline.revolutions
+        self._metrics.board.record(served.name, done.scored, slots, revolutions, last.timestamp)
+        faults = served.pipeline.last_faults
+        if faults is not None and faults.faulty:
+            self._metrics.board.sensor_faults(served.name, faults.counts())
+
+    def _run_detectors(self, served: ServedAsset, fresh: Sequence[ValidFrame]) -> Computed:
+        """The batch's results and record, computed in pieces on runner workers.
 
         A detector that overruns is quarantined (`_quarantine`) and the batch
-        runs again on the restored pipeline; so does a batch that waited its
-        whole deadline for a worker (the overrunning ones have been replaced).
+        runs again on the restored pipeline; so does a batch one of whose
+        pieces waited its whole deadline for a worker (the overrunning ones
+        have been replaced), from the last commit if earlier pieces had run.
         """
         for _ in range(len(served.pipeline.slots) + _WAIT_RETRIES + 1):
             pipeline, latest = served.pipeline, served.latest
+            before = pipeline.revolutions
+            scored: list[Scored] = []
             try:
-                work = functools.partial(_compute, pipeline, served.identities, latest, fresh)
-                return self._runner.run(work, deadline=self._deadline)
+                *first, last = pieces(fresh)
+                for piece in first:
+                    work = functools.partial(process_piece, pipeline, piece)
+                    size = len(piece) * int(piece[0].samples.shape[0])
+                    scored.extend(self._runner.run(work, deadline=self._deadline, samples=size))
+                done = functools.partial(
+                    process_last_piece, pipeline, served.identities, latest, scored, fresh, last
+                )
+                length = int(fresh[0].samples.shape[0])
+                held = pipeline.config.learn_revolutions if pipeline.phase is Phase.LEARNING else 1
+                size = length * (len(last) + held)  # the piece, and the record to capture
+                return self._runner.run(done, deadline=self._deadline, samples=size)
             except DeadlineNotStartedError:
+                if pipeline.revolutions != before:  # earlier pieces ran: start from the commit
+                    self._quarantine(served, None, restart_only=True)
                 continue
             except DeadlineExceededError:
                 self._quarantine(served, pipeline.running)
         raise DeadlineExceededError(f"asset {served.name!r}: no detector work finished in time")
 
-    def _quarantine(self, served: _Asset, hung: str | None) -> None:
+    def _quarantine(
+        self, served: ServedAsset, hung: str | None, *, restart_only: bool = False
+    ) -> None:
         """Take ``hung`` out of the asset's pipeline, restored from its last commit.
 
         The overrunning call still holds the old pipeline, so it is given up
         whole: the new one has every other detector as last committed, and
         carries the error counts on (a counter must not go back).
+        ``restart_only`` restores the pipeline and quarantines nothing (a
+        batch whose later piece found no worker in time).
         """
         old = served.pipeline
+        if restart_only:
+            restored = self._served.load(served.name, self._store.load(served.name)).pipeline
+            restored.quarantined = old.quarantined
+            for before, after in zip(old.slots, restored.slots, strict=True):
+                after.errors, after.last_error = before.errors, before.last_error
+            served.pipeline = restored
+            return
         if hung is None:
             raise DeadlineExceededError(
                 f"asset {served.name!r}: the batch overran {self._deadline:g} s outside any "
@@ -323,7 +304,7 @@ class Ingest:
             hung,
             self._deadline,
         )
-        restored = self._load(served.name, self._store.load(served.name)).pipeline
+        restored = self._served.load(served.name, self._store.load(served.name)).pipeline
         restored.quarantined = old.quarantined | {hung}
         for before, after in zip(old.slots, restored.slots, strict=True):
             after.errors, after.last_error = before.errors, before.last_error
@@ -332,8 +313,8 @@ class Ingest:
                 after.last_error = f"timeout: overran the batch deadline of {self._deadline:g} s"
         served.pipeline = restored
 
-    def _reload(self, served: _Asset) -> None:
-        fresh = self._load(served.name, self._store.load(served.name))
+    def _reload(self, served: ServedAsset) -> None:
+        fresh = self._served.load(served.name, self._store.load(served.name))
         fresh.pipeline.quarantined = served.pipeline.quarantined
         served.pipeline = fresh.pipeline
         served.last_sequence = fresh.last_sequence
@@ -343,7 +324,7 @@ class Ingest:
 
     def reject(self, rejection: Rejection) -> None:
         """Count a rejected frame (under its asset if served, else ``_unknown``)."""
-        asset = rejection.asset if rejection.asset in self._assets else "_unknown"
+        asset = rejection.asset if self._served.peek(rejection.asset) else "_unknown"
         self._metrics.board.reject(asset, rejection.reason.value)
         log.info(
             "rejected frame %s/%d: %s (%s)",
@@ -361,7 +342,7 @@ class Ingest:
         are counted in ``gearwatch_frames_dropped_total{asset,reason}`` once
         the new position is committed, with the detector state unchanged.
         """
-        served = self._asset(asset)
+        served = self._served.get(asset)
         if served is None:
             raise KeyError(f"asset {asset!r} is not served")
         with served.lock:
@@ -369,7 +350,7 @@ class Ingest:
             start = first if committed is None else max(first, committed + 1)
             if start > last:
                 return -1 if committed is None else committed
-            self._store.commit(asset, last, served.record(), served.pipeline.revolutions)
+            self._commit(asset, last, served.record(), served.pipeline.revolutions)
             served.last_sequence = last
         self._metrics.board.drop(asset, reason, last - start + 1)
         log.warning(
@@ -399,9 +380,9 @@ class Ingest:
         show anything learned before.
         False if the server has never seen ``asset`` (a typo must not create one).
         """
-        if asset not in self._assets and self._store.load(asset) is None:
+        if self._served.peek(asset) is None and self._store.load(asset) is None:
             return False
-        served = self._asset(asset)
+        served = self._served.get(asset)
         if served is None:
             return False
         with served.lock:
@@ -427,6 +408,59 @@ class Ingest:
         log.warning("asset %s: re-learning on operator request", asset)
         return True
 
+    def reset_numbering(self, asset: str) -> bool:
+        """Forget the asset's committed position, so its next frame is accepted as its first.
+
+        For an agent whose numbering restarted (a replaced agent box with a
+        fresh buffer) or was pushed to the top of the range: the position goes
+        from the store and from memory in one step under the asset's lock (a
+        batch being applied finishes first; the next one finds no position).
+        The learned model, the revolution length, the life count, counters and
+        evidence are kept. The agent learns of it on its next stream (its
+        Welcome says nothing is committed); a stream open meanwhile keeps the
+        position it was told. False if the server has never seen ``asset``.
+        """
+        if self._served.peek(asset) is None and self._store.load(asset) is None:
+            return False
+        served = self._served.get(asset)
+        if served is None:
+            return False
+        with served.lock:
+            before = served.last_sequence
+            self._store.forget_sequence(asset)  # one transaction; memory only after it
+            served.last_sequence = None
+        log.warning(
+            "asset %s: sequence numbering reset on operator request (was at %s): its next "
+            "frame is its first position",
+            asset,
+            before,
+        )
+        return True
+
+    def export_baseline(self, asset: str) -> bytes | None:
+        """The asset's learned state as baseline-file bytes, for an undo to restore.
+
+        None if the server has never seen ``asset``, or if a detector is still
+        learning (a half-learned state is no baseline to go back to).
+        """
+        if self._served.peek(asset) is None and self._store.load(asset) is None:
+            return None
+        served = self._served.get(asset)
+        if served is None:
+            return None
+        with served.lock:
+            if served.samples_per_rev is None:
+                return None
+            try:
+                learned = capture_baseline(
+                    served.pipeline,
+                    self._host.registrations(),
+                    samples_per_rev=served.samples_per_rev,
+                )
+            except BaselineError:  # a detector still learning: nothing learned to keep
+                return None
+        return encode_baseline(learned)
+
     def import_baseline(self, asset: str, baseline: bytes) -> tuple[str, ...]:
         """Commission ``asset`` on a baseline file's bytes: it monitors from its next revolution.
 
@@ -451,8 +485,7 @@ class Ingest:
         gearwatch.server.baseline.BaselineError
             If the bytes are not a valid baseline, or it does not fit (why).
         """
-        with self._registry_lock:
-            served = self._assets.get(asset)
+        served = self._served.peek(asset)
         pipeline_config = self._config.pipeline_for(asset)
         if served is None or pipeline_config is None:
             raise AssetNotFoundError(f"no asset {asset!r} on this server")
@@ -482,7 +515,7 @@ class Ingest:
                 samples_per_rev=learned.samples_per_rev,
                 last_timestamp=served.last_timestamp,
             )
-            self._store.commit(asset, served.last_sequence, record, pipeline.revolutions)
+            self._commit(asset, served.last_sequence, record, pipeline.revolutions)
             served.pipeline = pipeline
             served.identities = identities
             served.samples_per_rev = learned.samples_per_rev
@@ -497,7 +530,7 @@ class Ingest:
         )
         return restored.detectors
 
-    def _reset_board(self, served: _Asset) -> None:
+    def _reset_board(self, served: ServedAsset) -> None:
         """The asset's metrics as after a restart on its new state (counters start again)."""
         self._metrics.board.remove_asset(served.name)
         self._metrics.board.ensure_asset(
@@ -510,15 +543,13 @@ class Ingest:
 
     def evidence(self, asset: str) -> list[bytes] | None:
         """The asset's kept evidence (`gearwatch.server.evidence`); None if it is not served."""
-        with self._registry_lock:
-            if asset not in self._assets:
-                return None
+        if self._served.peek(asset) is None:
+            return None
         return self._evidence.records(asset)
 
     def status(self) -> list[AssetStatusData]:
         """A snapshot of every served asset, sorted by id."""
-        with self._registry_lock:
-            assets = sorted(self._assets.values(), key=lambda a: a.name)
+        assets = self._served.all()
         rows = []
         for a in assets:
             with a.lock:
@@ -542,83 +573,8 @@ _WAIT_RETRIES = 2
 """Times a batch may wait a whole deadline for a worker before its stream fails."""
 
 
-@dataclass(frozen=True)
-class _Computed:
-    """What a batch's detector work gives: its results, latest values and record."""
-
-    scored: list[Scored]
-    latest: dict[str, LatestResult]
-    state: AssetState
-
-
-def _compute(
-    pipeline: AssetPipeline,
-    identities: Sequence[SlotIdentity],
-    latest: dict[str, LatestResult],
-    fresh: Sequence[ValidFrame],
-) -> _Computed:
-    """Run ``fresh`` through ``pipeline`` and capture the record (on a runner worker).
-
-    It changes nothing but ``pipeline``: if it overruns, the caller drops the
-    pipeline and nothing else holds what it was doing.
-    """
-    block = np.stack([f.samples for f in fresh])
-    speed, load = _operating_state(fresh) if pipeline.binned else (None, None)
-    scored = pipeline.process(block, speed_rpm=speed, load=load)
-    latest = _latest_values(latest, scored, pipeline.stale_latest())
-    state = capture(
-        pipeline,
-        identities,
-        latest=latest,
-        samples_per_rev=int(block.shape[1]),
-        last_timestamp=fresh[-1].timestamp,
-    )
-    return _Computed(scored, latest, state)
-
-
-def _latest_values(
-    previous: dict[str, LatestResult],
-    scored: Sequence[Scored],
-    stale: frozenset[str] = frozenset(),
-) -> dict[str, LatestResult]:
-    """Each detector's last row after this block (unchanged detectors keep theirs).
-
-    ``stale`` detectors have none: their last revolution's operating bin does
-    not monitor, so a row of another bin must not stand for it
-    (`AssetPipeline.stale_latest`).
-    """
-    latest = dict(previous)
-    for s in scored:
-        results = s.results
-        if not len(results):
-            continue
-        residual = results.extras.get("residual_variance")
-        latest[s.detector] = LatestResult(
-            cdd=int(results.cdd[-1]),
-            score=_finite(results.score[-1]),
-            threshold=_finite(results.threshold),
-            residual_variance=None if residual is None else _finite(residual[-1]),
-        )
-    for name in stale:
-        latest.pop(name, None)
-    return latest
-
-
-def _operating_state(frames: Sequence[ValidFrame]) -> tuple[OperatingValues, OperatingValues]:
-    """Each frame's speed and load as arrays, NaN where the frame carried none."""
-    speed = [np.nan if f.speed_rpm is None else f.speed_rpm for f in frames]
-    load = [np.nan if f.load is None else f.load for f in frames]
-    return np.array(speed, dtype=np.float64), np.array(load, dtype=np.float64)
-
-
 def _get(latest: LatestResult | None, name: str) -> float | None:
     return None if latest is None else getattr(latest, name)
-
-
-def _finite(value: float) -> float | None:
-    """A float for strict JSON: NaN and Inf become None."""
-    value = float(value)
-    return value if np.isfinite(value) else None
 
 
 def _or_nan(value: float | None) -> float:

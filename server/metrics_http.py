@@ -1,11 +1,13 @@
-"""The metrics HTTP endpoint: ``/metrics`` for Prometheus and a landing page at ``/``.
+"""The metrics HTTP endpoint: ``/metrics`` for Prometheus and the status page at ``/``.
 
 ``/metrics`` is prometheus_client's own WSGI app, so content negotiation
 (OpenMetrics when the scraper asks for it, gzip when it accepts it, ``name[]``
 filters) behaves exactly as in any other Python exporter. Around it sits a
-small router: a landing page at ``/`` so a person who opens the port in a
-browser sees what it is, and 404 for everything else instead of
-prometheus_client's habit of serving metrics on every path.
+small router: the status page (`gearwatch.server.status_page`: the fleet at
+``/``, one asset at ``/asset/ID``) so a person who opens the port in a
+browser sees the fleet, and 404 for everything else instead of
+prometheus_client's habit of serving metrics on every path. Both share the
+TLS and client certificates of the port.
 
 Each request runs in its own thread, so a slow scraper never blocks another.
 The port answers without a credential, so a client that sends half a request
@@ -16,13 +18,17 @@ once (more are closed on accept), which bounds the threads whatever arrives.
 
 from __future__ import annotations
 
+import errno
 import html
+import io
 import logging
+import os
 import socket
 import ssl
 import sys
 import threading
-from collections.abc import Callable, Iterable
+import urllib.parse
+from collections.abc import Callable, Iterable, Sequence
 from socketserver import ThreadingMixIn
 from typing import Any
 from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
@@ -32,9 +38,16 @@ from prometheus_client import CollectorRegistry, make_wsgi_app
 from gearwatch.server.config import split_host_port
 from gearwatch.server.metrics import VERSION, BoardCollector
 from gearwatch.server.metrics_text import metrics_app
+from gearwatch.server.status_page import StatusPage
 from gearwatch.server.tls import TlsServerMixin, with_tls
 
-__all__ = ["MAX_CONNECTIONS", "READ_TIMEOUT_SECONDS", "MetricsHttpServer", "start_metrics_http"]
+__all__ = [
+    "MAX_CONNECTIONS",
+    "READ_TIMEOUT_SECONDS",
+    "MetricsHttpServer",
+    "cannot_listen",
+    "start_metrics_http",
+]
 
 log = logging.getLogger(__name__)
 
@@ -120,25 +133,97 @@ def _landing_page(version: str) -> bytes:
     ).encode()
 
 
-def _router(metrics_app: _WsgiApp, version: str) -> _WsgiApp:
-    """Send ``/metrics`` to prometheus_client, ``/`` to the landing page, the rest to 404."""
+def _router(metrics_app: _WsgiApp, version: str, status: StatusPage | None) -> _WsgiApp:
+    """``/metrics`` to prometheus_client, ``/`` and ``/asset/ID`` to the status page, else 404.
+
+    Without a status page, ``/`` is a one-line landing page.
+    """
     page = _landing_page(version)
 
     def app(environ: _Environ, start_response: _StartResponse) -> Iterable[bytes]:
         path = environ.get("PATH_INFO", "")
         if path == "/metrics":
             return metrics_app(environ, start_response)
+        if status is not None and status.handles(path):
+            return status(environ, start_response)
         if path == "/":
             if environ.get("REQUEST_METHOD") != "GET":
                 start_response("405 Method Not Allowed", [("Allow", "GET")])
                 return [b""]
             start_response("200 OK", [("Content-Type", "text/html; charset=utf-8")])
             return [page]
-        body = b"404 Not Found: see /metrics\n"
+        body = b"404 Not Found: see / and /metrics\n"
         start_response("404 Not Found", [("Content-Type", "text/plain; charset=utf-8")])
         return [body]
 
     return app
+
+
+def cannot_listen(listen: str, purpose: str, exc: BaseException) -> OSError:
+    """The error for a port that cannot be bound, naming the address, the port's use and why.
+
+    ``exc`` is what the bind raised. When it carries no errno (gRPC's
+    "Failed to bind" is a bare RuntimeError) the reason is found by binding
+    the same address once more with a plain socket, which fails the same way
+    while the address is taken, so the message says "address already in use"
+    rather than gRPC's generic text.
+
+    Examples
+    --------
+    >>> import errno
+    >>> str(cannot_listen("127.0.0.1:9109", "metrics", OSError(errno.EADDRINUSE, "in use")))
+    'cannot listen on 127.0.0.1:9109 for metrics: address already in use'
+    """
+    code = exc.errno if isinstance(exc, OSError) and exc.errno else _bind_errno(listen)
+    if code:
+        reason = os.strerror(code)
+        reason = reason[:1].lower() + reason[1:]
+    else:
+        reason = str(exc).removeprefix(f"cannot listen on {listen}: ") or type(exc).__name__
+    error = OSError(f"cannot listen on {listen} for {purpose}: {reason}")
+    error.errno = code or errno.EADDRNOTAVAIL
+    return error
+
+
+def _bind_errno(listen: str) -> int | None:
+    """The errno binding ``listen`` gives now (None: it binds, or the name does not resolve)."""
+    try:
+        host, port = split_host_port(listen)
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except (ValueError, OSError):
+        return None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as gRPC binds
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            return exc.errno
+    return None
+
+
+def _exposition(metrics: _WsgiApp) -> Callable[[Sequence[str]], str]:
+    """The text ``GET /metrics?name[]=...`` answers, asked of ``metrics`` in-process."""
+
+    def read(names: Sequence[str]) -> str:
+        environ: _Environ = {
+            "REQUEST_METHOD": "GET",
+            "PATH_INFO": "/metrics",
+            "QUERY_STRING": urllib.parse.urlencode([("name[]", n) for n in names]),
+            "HTTP_ACCEPT": "text/plain",
+            "wsgi.input": io.BytesIO(),
+        }
+        answered: list[str] = []
+
+        def start_response(status: str, headers: Any, exc_info: Any = None) -> None:
+            answered.append(status)
+
+        body = b"".join(metrics(environ, start_response))
+        if not answered or not answered[0].startswith("200"):
+            raise RuntimeError(f"/metrics answered {answered[:1]} to the status page")
+        return body.decode("utf-8")
+
+    return read
 
 
 class MetricsHttpServer:
@@ -172,6 +257,7 @@ def start_metrics_http(
     version: str = VERSION,
     tls: ssl.SSLContext | None = None,
     board: BoardCollector | None = None,
+    status: StatusPage | None = None,
     read_timeout: float = READ_TIMEOUT_SECONDS,
     max_connections: int = MAX_CONNECTIONS,
 ) -> tuple[MetricsHttpServer, int]:
@@ -208,7 +294,8 @@ def start_metrics_http(
     ValueError
         If ``listen`` is not ``HOST:PORT``.
     OSError
-        If the address cannot be bound (in use, not local).
+        If the address cannot be bound: ``cannot listen on HOST:PORT for
+        metrics: address already in use`` (or the other reason).
     """
     host, port = split_host_port(listen)
     server_class = _IPv6WSGIServer if ":" in host else _ThreadingWSGIServer
@@ -219,12 +306,17 @@ def start_metrics_http(
         if board is None
         else metrics_app(registry, board.text, board.left_out)
     )
-    app = _router(metrics, version)
+    if status is not None:
+        status.read_metrics_from(_exposition(metrics))
+    app = _router(metrics, version, status)
     capped: type[Any] = type(
         server_class.__name__, (server_class,), {"max_connections": max_connections}
     )
     handler = type("_TimedHandler", (_QuietHandler,), {"timeout": read_timeout})
-    httpd = make_server(host, port, app, server_class=capped, handler_class=handler)
+    try:
+        httpd = make_server(host, port, app, server_class=capped, handler_class=handler)
+    except OSError as exc:
+        raise cannot_listen(listen, "metrics", exc) from exc
     thread = threading.Thread(
         target=httpd.serve_forever,
         kwargs={"poll_interval": _POLL_SECONDS},

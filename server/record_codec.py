@@ -21,7 +21,9 @@ their types read back unchanged.
 Large values (`PART_MIN` bytes or more) are split off as *parts*
 (`encode_record`), so the store writes a learned model once and rewrites per
 batch only the row (sequence, counters, latest results, small scorer memory)
-and the parts that changed.
+and the parts that changed. Arrays of revolutions (learning buffers, windows)
+are cut into content-defined chunks (`gearwatch.server.record_chunks`), so a
+buffer that grows or a window that shifts costs the store only its new rows.
 """
 
 from __future__ import annotations
@@ -35,6 +37,13 @@ from typing import Any
 
 import numpy as np
 
+from gearwatch.server.record_chunks import (
+    CHUNKS_KEY,
+    ChunkChecksumError,
+    chunk_array,
+    join_chunks,
+    part_digests,
+)
 from gearwatch.server.state import AssetState, StateRecordError
 
 __all__ = [
@@ -175,6 +184,9 @@ def encode_record(state: AssetState) -> EncodedRecord:
 
 def _split(value: Any, path: str, parts: dict[str, tuple[str, str]]) -> Any:
     """``value`` with each large leaf moved to ``parts`` and replaced by its reference."""
+    chunked = chunk_array(value, parts)
+    if chunked is not None:
+        return chunked
     if isinstance(value, dict) and _MARK not in value:
         return {k: _split(v, f"{path}/{k}", parts) for k, v in value.items()}
     if isinstance(value, list) and any(isinstance(v, dict | list) for v in value):
@@ -226,19 +238,16 @@ def decode_record(
     return AssetState.from_plain(asset, data)
 
 
-class PartChecksumError(StateRecordError):
-    """A part of a stored record is missing or fails the sha256 its row names."""
-
-
-def part_digests(parts: Mapping[str, str]) -> dict[str, str]:
-    """The sha256 (hex) of each part's text, by path."""
-    return {path: hashlib.sha256(body.encode()).hexdigest() for path, body in parts.items()}
+PartChecksumError = ChunkChecksumError
+"""A part (or chunk) of a stored record is missing or fails the sha256 its row names."""
 
 
 def _joined(asset: str, value: Any, parts: Mapping[str, str], digests: Mapping[str, str]) -> Any:
     if isinstance(value, dict):
         if _PART in value:
             return _part(asset, value, parts, digests)
+        if CHUNKS_KEY in value:
+            return join_chunks(asset, value, parts, digests)
         return {k: _joined(asset, v, parts, digests) for k, v in value.items()}
     if isinstance(value, list):
         return [_joined(asset, v, parts, digests) for v in value]

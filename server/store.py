@@ -43,51 +43,57 @@ record is durable, so the server still acknowledges nothing uncommitted.
 
 from __future__ import annotations
 
-import hashlib
 import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Protocol, Self
+from typing import Any, Self
 
 from gearwatch.server.group_commit import GroupCommitter
-from gearwatch.server.record_codec import (
-    EncodedRecord,
-    PartChecksumError,
-    decode_record,
-    encode_record,
-    part_digests,
-)
+from gearwatch.server.record_codec import PartChecksumError, decode_record, part_digests
 from gearwatch.server.state import AssetState, StateRecordError
+from gearwatch.server.store_api import AssetRecord, StateStore, WriteStats
 from gearwatch.server.store_file import (
     APPLICATION_ID,
     COLUMNS,
     SCHEMA_VERSION,
     StateFileLock,
     StoreError,
+    StoreFullError,
     StoreLockedError,
     check_path,
     make_parent,
     open_store_file,
+    rollback,
+    write_error,
 )
+from gearwatch.server.store_rows import StoreRow, make_row, record_checksum
 
 __all__ = [
     "APPLICATION_ID",
+    "GROUP_BYTES",
     "SCHEMA_VERSION",
     "AssetRecord",
     "SqliteStateStore",
     "StateFileLock",
     "StateStore",
     "StoreError",
+    "StoreFullError",
     "StoreLockedError",
     "WriteStats",
     "record_checksum",
 ]
 
 _SELECT = ", ".join(COLUMNS)
+
+GROUP_BYTES = 4 * 1024 * 1024
+"""Bytes one group commit writes besides its leader's row: ≈ 10–20 ms of SQLite and fsync.
+
+With it, an asset's commit waits at most for the transaction under way and
+its own, whatever other assets write (`gearwatch.server.group_commit`).
+"""
 
 _PART_UPSERT = """
 INSERT INTO asset_part (asset, path, body) VALUES (?, ?, ?)
@@ -109,150 +115,6 @@ WHERE asset_state.last_sequence IS NULL OR excluded.last_sequence >= asset_state
 """
 
 
-def record_checksum(
-    asset: str, last_sequence: int | None, revolutions: int, text: str | None
-) -> str:
-    """sha256 (hex) of one record: asset, sequence, life revolutions and the state's exact bytes."""
-    head = f"{asset}\x00{last_sequence}\x00{revolutions}\x00".encode()
-    body = b"\x00" if text is None else b"\x01" + text.encode()
-    return hashlib.sha256(head + body).hexdigest()
-
-
-@dataclass(frozen=True)
-class AssetRecord:
-    """What the store holds for one asset.
-
-    Attributes
-    ----------
-    asset : str
-        The asset id.
-    last_sequence : int or None
-        Highest committed frame sequence number; None if the state was reset
-        while keeping the record.
-    state : AssetState or None
-        The asset's detectors and latest results (checksum verified); None
-        after `forget_state`.
-    revolutions : int
-        Revolutions applied over the asset's life.
-    updated_at : float
-        Unix time of the last write.
-    """
-
-    asset: str
-    last_sequence: int | None
-    state: AssetState | None
-    revolutions: int
-    updated_at: float
-
-    @property
-    def pipeline_state(self) -> dict[str, Any] | None:
-        """The detectors' state in the form `AssetPipeline.save_state` gives (None if forgotten)."""
-        return None if self.state is None else self.state.pipeline_state()
-
-
-@dataclass(frozen=True)
-class WriteStats:
-    """What `SqliteStateStore.commit` has written since the store was opened.
-
-    The benchmarks read it to report bytes per asset and batch and records
-    per fsync.
-    """
-
-    transactions: int
-    """Transactions (each one fsync of the WAL)."""
-    records: int
-    """Records committed in them."""
-    state_bytes: int
-    """Bytes of state written in them: rows' text and the parts that changed."""
-
-
-class StateStore(Protocol):
-    """What the server needs from a state store; kept small so other databases fit."""
-
-    def load(self, asset: str) -> AssetRecord | None:
-        """The record of ``asset``, or None if it has none."""
-        ...
-
-    def load_all(self) -> dict[str, AssetRecord]:
-        """Every record, by asset id."""
-        ...
-
-    def commit(
-        self,
-        asset: str,
-        last_sequence: int,
-        state: AssetState,
-        revolutions: int,
-    ) -> None:
-        """Store state and sequence number in one transaction, durably, before returning.
-
-        Raises `StoreError` (and keeps the previous record) if it cannot.
-        """
-        ...
-
-    def delete(self, asset: str) -> bool:
-        """Remove the record of ``asset``; False if it had none."""
-        ...
-
-    def forget_state(self, asset: str) -> bool:
-        """Drop the pipeline state but keep sequence number and life revolutions.
-
-        This is what a re-learn after a repair wants: the detectors start
-        learning anew, while frames already committed are still recognised as
-        such. False if the asset has no record.
-        """
-        ...
-
-    def assets(self) -> list[str]:
-        """Asset ids with a record, sorted."""
-        ...
-
-    def close(self) -> None:
-        """Release the store; further calls raise `StoreError`."""
-        ...
-
-
-def _encode_state(asset: str, state: AssetState) -> EncodedRecord:
-    """Compact JSON text of ``state`` (NaN as ``NaN``: learning-phase scores may hold it)."""
-    if not isinstance(state, AssetState):
-        raise StoreError(f"asset {asset!r}: state must be an AssetState, got {type(state)}")
-    if state.asset != asset:
-        raise StoreError(f"asset {asset!r}: the state given is of asset {state.asset!r}")
-    try:
-        return encode_record(state)
-    except StateRecordError as exc:
-        raise StoreError(str(exc)) from exc
-
-
-@dataclass(frozen=True)
-class _Row:
-    """One record as written: the row (asset, sequence, text, sha256, revolutions, time), parts."""
-
-    values: tuple[str, int, str, str, int, float]
-    parts: dict[str, tuple[str, str]]
-
-    @property
-    def asset(self) -> str:
-        return self.values[0]
-
-
-def _row(asset: str, last_sequence: int, state: AssetState, revolutions: int) -> _Row:
-    """The checked, encoded and checksummed row (done before any lock is taken)."""
-    _check_commit_args(asset, last_sequence, revolutions)
-    encoded = _encode_state(asset, state)
-    checksum = record_checksum(asset, last_sequence, revolutions, encoded.text)
-    values = (asset, last_sequence, encoded.text, checksum, revolutions, time.time())
-    return _Row(values, encoded.parts)
-
-
-def _check_commit_args(asset: str, last_sequence: int, revolutions: int) -> None:
-    if not isinstance(asset, str) or not asset:
-        raise StoreError(f"asset id must be a non-empty string, got {asset!r}")
-    for name, value in (("last_sequence", last_sequence), ("revolutions", revolutions)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-            raise StoreError(f"asset {asset!r}: {name} must be an integer ≥ 0, got {value!r}")
-
-
 class SqliteStateStore:
     """The default `StateStore`: one SQLite file.
 
@@ -264,6 +126,13 @@ class SqliteStateStore:
     exclusive : bool
         Hold `StateFileLock` on ``PATH.lock`` until `close` (a server, or an
         offline writer); False opens without it (readers).
+    max_bytes : int or None
+        Cap the file at this size (``PRAGMA max_page_count``): a commit that
+        would grow it further fails `StoreFullError` as on a full disk.
+    group_bytes : int
+        A group commit writes at most this many bytes besides its leader's
+        own row (`GroupCommitter`'s ``max_weight``), smallest rows first, so
+        a small row never waits behind more than one large one.
 
     Raises
     ------
@@ -298,10 +167,19 @@ class SqliteStateStore:
     41
     """
 
-    def __init__(self, path: str | Path, *, exclusive: bool = False) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        exclusive: bool = False,
+        max_bytes: int | None = None,
+        group_bytes: int = GROUP_BYTES,
+    ) -> None:
         self.path = Path(path)
         self._lock = threading.Lock()
-        self._group: GroupCommitter[_Row] = GroupCommitter(self._write_group)
+        self._group: GroupCommitter[StoreRow] = GroupCommitter(
+            self._write_group, weight=self._weight, max_weight=group_bytes
+        )
         self._written_bytes = 0
         self._stored_parts: dict[str, dict[str, str]] = {}
         """sha256 by path of each asset's parts on disk, as far as known (exclusive only)."""
@@ -312,7 +190,7 @@ class SqliteStateStore:
             self._file_lock = StateFileLock(self.path)
             self._file_lock.acquire()
         try:
-            self._conn: sqlite3.Connection | None = open_store_file(self.path)
+            self._conn: sqlite3.Connection | None = open_store_file(self.path, max_bytes=max_bytes)
         except BaseException:
             if self._file_lock is not None:
                 self._file_lock.release()
@@ -427,9 +305,13 @@ class SqliteStateStore:
             for one asset), or the write fails. The previous record is then
             unchanged.
         """
-        self._group.submit(_row(asset, last_sequence, state, revolutions))
+        self._group.submit(make_row(asset, last_sequence, state, revolutions))
 
-    def _write_group(self, rows: Sequence[_Row]) -> list[BaseException | None]:
+    def _weight(self, row: StoreRow) -> int:
+        """Bytes ``row`` will write (its parts on disk are read without the lock: an estimate)."""
+        return row.weight(self._stored_parts.get(row.asset))
+
+    def _write_group(self, rows: Sequence[StoreRow]) -> list[BaseException | None]:
         """One transaction for ``rows`` (a group commit); each row's own error, if any.
 
         A row whose sequence number is below the stored one is not written
@@ -446,23 +328,23 @@ class SqliteStateStore:
                     errors = [self._upsert(conn, row) for row in rows]
                     conn.execute("COMMIT")
                 except BaseException:
-                    conn.execute("ROLLBACK")
+                    rollback(conn)
                     raise
             except sqlite3.Error as exc:
                 self._written_bytes = written
                 self._stored_parts.clear()  # the rollback may have undone what was known
-                raise StoreError(f"{self.path}: {exc}") from exc
+                raise write_error(self.path, exc) from exc
             self._remember_written(r for r, e in zip(rows, errors, strict=True) if e is None)
         return errors
 
-    def _remember_written(self, rows: Iterable[_Row]) -> None:
+    def _remember_written(self, rows: Iterable[StoreRow]) -> None:
         """After a commit: the parts on disk are those of the rows just written (under lock)."""
         if self._file_lock is None:
             return
         for row in rows:
             self._stored_parts[row.asset] = {path: d for path, (_, d) in row.parts.items()}
 
-    def _upsert(self, conn: sqlite3.Connection, row: _Row) -> StoreError | None:
+    def _upsert(self, conn: sqlite3.Connection, row: StoreRow) -> StoreError | None:
         """Write one row and its changed parts in the open transaction; its error, if any."""
         if conn.execute(_UPSERT, row.values).rowcount == 0:
             stored = conn.execute(
@@ -500,7 +382,7 @@ class SqliteStateStore:
         All or none, with one fsync for them all (seeding a fleet, a group
         commit); the checks are those of `commit`.
         """
-        rows = [_row(*record) for record in records]
+        rows = [make_row(*record) for record in records]
         with self._lock:
             conn = self._connection()
             try:
@@ -514,13 +396,13 @@ class SqliteStateStore:
                             )
                     conn.execute("COMMIT")
                 except BaseException:
-                    conn.execute("ROLLBACK")
+                    rollback(conn)
                     raise
             except (sqlite3.Error, StoreError) as exc:
                 self._stored_parts.clear()
                 if isinstance(exc, StoreError):
                     raise
-                raise StoreError(f"{self.path}: {exc}") from exc
+                raise write_error(self.path, exc) from exc
             self._remember_written(rows)
 
     def delete(self, asset: str) -> bool:
@@ -555,24 +437,55 @@ class SqliteStateStore:
 
         return self._transaction(asset, forget)
 
+    def forget_sequence(self, asset: str) -> bool:
+        """Forget the committed sequence number; keep the state, its parts and life revolutions.
+
+        The record must pass its checksum first: re-signing a record that
+        was changed outside gearwatch would make it look sound.
+        """
+
+        def forget(conn: sqlite3.Connection) -> bool:
+            row = conn.execute(
+                f"SELECT {_SELECT} FROM asset_state WHERE asset = ?", (asset,)
+            ).fetchone()
+            if row is None:
+                return False
+            _, last, text, checksum, revolutions, _ = row
+            if record_checksum(asset, last, int(revolutions), text) != checksum:
+                raise self._checksum_error(asset, "stored record")
+            conn.execute(
+                "UPDATE asset_state SET last_sequence = NULL, sha256 = ?, updated_at = ? "
+                "WHERE asset = ?",
+                (record_checksum(asset, None, int(revolutions), text), time.time(), asset),
+            )
+            return True
+
+        with self._lock:
+            return self._run(self._connection(), forget)
+
     def _transaction(self, asset: str, work: Callable[[sqlite3.Connection], bool]) -> bool:
         """Run ``work`` in one transaction on ``asset``'s rows; what is known of its parts goes."""
         with self._lock:
             conn = self._connection()
             self._stored_parts.pop(asset, None)
-            try:
-                conn.execute("BEGIN IMMEDIATE")
-                try:
-                    done = work(conn)
-                    conn.execute("COMMIT")
-                except BaseException:
-                    conn.execute("ROLLBACK")
-                    raise
-            except sqlite3.Error as exc:
-                raise StoreError(f"{self.path}: {exc}") from exc
+            done = self._run(conn, work)
         if done and self._file_lock is not None:
             with self._lock:
                 self._stored_parts[asset] = {}
+        return done
+
+    def _run(self, conn: sqlite3.Connection, work: Callable[[sqlite3.Connection], bool]) -> bool:
+        """``work`` in one transaction (under the lock); `StoreError` if SQLite fails."""
+        try:
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                done = work(conn)
+                conn.execute("COMMIT")
+            except BaseException:
+                rollback(conn)
+                raise
+        except sqlite3.Error as exc:
+            raise write_error(self.path, exc) from exc
         return done
 
     def assets(self) -> list[str]:

@@ -7,6 +7,7 @@ one, upgrading version 2 to 3) and refuses anything else untouched.
 
 from __future__ import annotations
 
+import errno
 import sqlite3
 from pathlib import Path
 
@@ -18,10 +19,13 @@ __all__ = [
     "SCHEMA_VERSION",
     "StateFileLock",
     "StoreError",
+    "StoreFullError",
     "StoreLockedError",
     "check_path",
     "make_parent",
     "open_store_file",
+    "rollback",
+    "write_error",
 ]
 
 APPLICATION_ID = 0x47574154
@@ -76,6 +80,18 @@ class StoreError(Exception):
     """The state store cannot be opened, read or written; the message says why."""
 
 
+class StoreFullError(StoreError):
+    """A write failed for want of space: the disk, or the store's own size cap, is full.
+
+    Nothing of the write is stored (SQLite rolled it back) and the store
+    stays usable: the same write succeeds once space is freed, so the server
+    tells agents to retry (UNAVAILABLE with this message) rather than fail.
+    ``reason`` is the ``reason`` label of ``gearwatch_store_errors_total``.
+    """
+
+    reason = "disk_full"
+
+
 class StoreLockedError(StoreError):
     """Another process holds the state file's lock (another server); the message names it."""
 
@@ -117,6 +133,39 @@ class StateFileLock:
         self._lock.release()
 
 
+_SQLITE_FULL = 13
+_NO_SPACE = frozenset({errno.ENOSPC, errno.EDQUOT})
+
+
+def write_error(path: Path, exc: sqlite3.Error | OSError) -> StoreError:
+    """The `StoreError` for a failed write: `StoreFullError` if it failed for want of space.
+
+    SQLite reports a full disk, a full quota and its own ``max_page_count``
+    alike, as ``SQLITE_FULL`` ("database or disk is full").
+    """
+    full = (isinstance(exc, OSError) and exc.errno in _NO_SPACE) or (
+        isinstance(exc, sqlite3.Error)
+        and (getattr(exc, "sqlite_errorcode", 0) & 0xFF) == _SQLITE_FULL
+    )
+    if full:
+        return StoreFullError(
+            f"{path}: the state store's disk is full ({exc}): nothing of this write was "
+            "stored; free space on that filesystem and the agents' retries go through"
+        )
+    return StoreError(f"{path}: {exc}")
+
+
+def rollback(conn: sqlite3.Connection) -> None:
+    """Roll back the open transaction, if SQLite has not already done so.
+
+    After ``SQLITE_FULL`` (and some I/O errors) SQLite has rolled back by
+    itself, and a ``ROLLBACK`` then raises "no transaction is active", which
+    would hide the error that matters.
+    """
+    if conn.in_transaction:
+        conn.execute("ROLLBACK")
+
+
 def check_path(path: Path) -> None:
     """`StoreError` unless ``path`` is a regular file or missing."""
     if path.exists() and not path.is_file():
@@ -131,8 +180,12 @@ def make_parent(path: Path) -> None:
         raise StoreError(f"{path}: cannot create its folder: {exc}") from exc
 
 
-def open_store_file(path: Path) -> sqlite3.Connection:
-    """Open (or create) the store file ``path``: schema checked, upgraded, WAL, FULL sync."""
+def open_store_file(path: Path, *, max_bytes: int | None = None) -> sqlite3.Connection:
+    """Open (or create) the store file ``path``: schema checked, upgraded, WAL, FULL sync.
+
+    ``max_bytes`` caps the database file (``PRAGMA max_page_count``): a write
+    that would grow it further fails `StoreFullError`, as on a full disk.
+    """
     check_path(path)
     make_parent(path)
     try:
@@ -141,6 +194,9 @@ def open_store_file(path: Path) -> sqlite3.Connection:
         raise StoreError(f"{path}: cannot open the state store: {exc}") from exc
     try:
         _prepare(path, conn)
+        if max_bytes is not None:
+            page = int(conn.execute("PRAGMA page_size").fetchone()[0])
+            conn.execute(f"PRAGMA max_page_count={max(1, int(max_bytes) // page)}")
     except BaseException:
         conn.close()
         raise
@@ -188,7 +244,7 @@ def _create(path: Path, conn: sqlite3.Connection) -> None:
             conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
         conn.execute("COMMIT")
     except BaseException:
-        conn.execute("ROLLBACK")
+        rollback(conn)
         raise
 
 
@@ -237,7 +293,7 @@ def _upgrade(path: Path, conn: sqlite3.Connection) -> None:
             conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
         conn.execute("COMMIT")
     except BaseException:
-        conn.execute("ROLLBACK")
+        rollback(conn)
         raise
 
 

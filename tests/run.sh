@@ -33,6 +33,18 @@ if ! command -v jackd >/dev/null || ! ldconfig -p | grep -q libportaudio.so.2; t
   fi
 fi
 
+# Chromium (headless) for the status page's browser test.
+if ! command -v chromium >/dev/null; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    log "install Debian's chromium"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+      chromium fonts-dejavu-core >/dev/null
+  else
+    echo "chromium missing and not root: the status page's browser test will skip" >&2
+  fi
+fi
+
 log "ruff"
 ruff check .
 ruff format --check .

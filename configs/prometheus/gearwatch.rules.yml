@@ -170,6 +170,29 @@ groups:
             amplifier range (clipping, flat_line) or the encoder (missed_pulse).
           runbook: docs/deployment.md#gearwatchsensorfault
 
+      # Streams refused in every 5-minute window for 10 minutes (a single refusal,
+      # such as an agent reconnecting before its dead connection was dropped,
+      # does not alert): an agent that cannot get
+      # in sends nothing, so neither GearwatchFramesRejected nor (for an asset
+      # the server never had) GearwatchAgentSilent can fire. A mistyped asset
+      # id under `unknown_assets: refuse` restarts its agent every few seconds,
+      # unseen, without this. The reasons are a closed set, each at 0 from the
+      # server's start, so the first refusal counts. `shutting_down` is not
+      # among them: a draining server refuses by design.
+      - alert: GearwatchStreamsRefused
+        expr: rate(gearwatch_streams_refused_total[5m]) > 0
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "gearwatch server {{ $labels.instance }} refuses agent streams: {{ $labels.reason }}"
+          description: >-
+            The server at {{ $labels.instance }} has refused agent streams with reason
+            {{ $labels.reason }} ({{ $value | printf "%.3g" }} refusals/s over 5 minutes,
+            for more than 10 minutes). The refused agents send nothing: their assets are
+            not monitored. The server log names the agent, its address and the assets.
+          runbook: docs/deployment.md#gearwatchstreamsrefused
+
       - alert: GearwatchServerDown
         expr: up{job="gearwatch"} == 0
         for: 2m

@@ -46,6 +46,16 @@ persists), and anything where it turned itself off: the bearing and gearbox
 recordings of ``gearwatch evaluate`` (time-sampled, resampled to angle)
 calibrate at 0.7 to 3 samples of lag noise, so it is off for them.
 
+Time-sampled revolutions. A revolution resampled from time samples (a tacho,
+or the nominal speed) has no encoder pulse to miss: its lag wanders with the
+speed, and the check either turns itself off as too noisy or, on a steady
+machine, calibrates and then calls a speed drift a slip. Told so
+(``encoder_clocked=False``, which ``gearwatch replay`` of a time-sampled
+recording sets), the tracker does not run: it ends its learning at once,
+off, with the reason logged at INFO, no warning. Not told (a server whose
+agents resample), a check that turns itself off for noise warns once per
+asset, and the warning says what to do.
+
 The sums and the correlation are computed so that a row's result does not
 depend on the rows it came with (``cumsum`` and elementwise sums, no BLAS),
 so a server fed in batches and a replay fed file by file hold the same state.
@@ -83,6 +93,8 @@ _NOISE_FLOOR = 1e-12
 """Per-bin noise power floor, relative to the largest bin, so an empty bin cannot explode."""
 
 Complex = NDArray[np.complex128]
+
+_TIME_SAMPLED = "the revolutions are resampled from time samples: no encoder pulse to miss"
 
 
 def _spectra(rows: Block) -> Complex:
@@ -243,6 +255,9 @@ class EncoderSlipTracker:
         the check stays off.
     label : str
         Names the asset in log messages.
+    encoder_clocked : bool
+        False for revolutions resampled from time samples: the check stays
+        off (see the module docstring).
     """
 
     def __init__(
@@ -253,8 +268,10 @@ class EncoderSlipTracker:
         max_noise: float,
         min_calibration: int,
         label: str = "",
+        encoder_clocked: bool = True,
     ) -> None:
         self._label = label
+        self._encoder_clocked = encoder_clocked
         self._first_half = learn_revolutions - learn_revolutions // 2
         self._second_half = learn_revolutions // 2
         self._window = window
@@ -298,7 +315,9 @@ class EncoderSlipTracker:
         if self._p is None:
             self._p = p
             self._acc = _Accumulator(p // 2 + 1)
-            if p < MIN_SAMPLES_PER_REV:
+            if not self._encoder_clocked:
+                self._finish(None, _TIME_SAMPLED)
+            elif p < MIN_SAMPLES_PER_REV:
                 self._finish(None, f"{p} samples per revolution are too few")
         elif p != self._p:
             raise ValueError(
@@ -338,7 +357,14 @@ class EncoderSlipTracker:
         noise = float(np.sqrt(self._lag_sumsq / self._lag_count))
         matched = self._acc.matched(self._p)
         if noise > self._max_noise:
-            self._finish(noise, f"lag noise {noise:.3g} samples is above {self._max_noise:g}")
+            self._finish(
+                noise,
+                f"lag noise {noise:.3g} samples is above {self._max_noise:g}. Revolutions "
+                "resampled from time samples (a tacho or the nominal speed, no encoder "
+                "clocking the converter) always are: set sensor_faults: {encoder_clocked: "
+                "false} for this asset and this notice goes. Encoder-clocked: look at the "
+                "encoder's signal and the sensor, or raise pulse_max_noise",
+            )
             return
         self._finish(noise, None, matched)
 
@@ -349,7 +375,9 @@ class EncoderSlipTracker:
         self.enabled = why_off is None
         self._matched = matched
         self._acc, self._calibration = None, None
-        if why_off is not None:
+        if why_off == _TIME_SAMPLED:
+            log.info("asset %s: missed-pulse check off: %s", self._label, why_off)
+        elif why_off is not None:
             log.warning("asset %s: missed-pulse check off: %s", self._label, why_off)
 
     def _track(self, spectra: Complex) -> NDArray[np.bool_]:

@@ -131,6 +131,13 @@ class SensorFaultConfig:
         identical-run checks (a constant revolution is flat at any resolution).
     missed_pulse : bool
         Whether to look for encoder slips at all.
+    encoder_clocked : bool
+        Whether the revolutions are sampled by an encoder (one sample per
+        pulse). False for revolutions resampled from time samples (a tacho,
+        the nominal speed: ``gearwatch replay --fs --rpm``, the soundcard and
+        stdin sources with ``fs``): no pulse can be missed there, so the
+        missed-pulse check never flags and never warns, and stays off with
+        its reason recorded (so a baseline learnt so still fits a server).
     pulse_window : int
         Samples searched either side of the current lag (keep it below half a
         tooth pitch, ``p / (2 z)``).
@@ -147,6 +154,7 @@ class SensorFaultConfig:
     tolerance: float = 1e-6
     min_levels: int = 1024
     missed_pulse: bool = True
+    encoder_clocked: bool = True
     pulse_window: int = 3
     pulse_max_noise: float = 0.1
     pulse_min_calibration: int = 10
@@ -164,8 +172,9 @@ class SensorFaultConfig:
             "pulse_min_calibration",
         ):
             _check_int(name, getattr(self, name))
-        if not isinstance(self.missed_pulse, bool):
-            raise ValueError(f"missed_pulse: expected true or false, got {self.missed_pulse!r}")
+        for name in ("missed_pulse", "encoder_clocked"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
 
     def clip_samples(self, samples_per_rev: int) -> int:
         """Pinned samples that make a revolution of ``samples_per_rev`` clipped."""
@@ -362,6 +371,7 @@ class SensorFaultCheck:
                 max_noise=config.pulse_max_noise,
                 min_calibration=config.pulse_min_calibration,
                 label=asset,
+                encoder_clocked=config.encoder_clocked,
             )
 
     def check(self, block: Block, *, first: int = 0) -> FaultReport:

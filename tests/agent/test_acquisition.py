@@ -122,7 +122,7 @@ def test_overruns_reach_a_real_server_as_gaps_between_the_frames() -> None:
     sink = Sink()
     with serve(sink) as (port, _):
         result = run_bounded(client(port), numbered(10, {2: 3, 6: 1}))
-    assert sink.gaps == [(3, 5, "buffer_full"), (10, 10, "buffer_full")]
+    assert sink.gaps == [(3, 5, "acquisition_overrun"), (10, 10, "acquisition_overrun")]
     assert sink.applied == [0, 1, 2, 6, 7, 8, 9, 11, 12, 13]
     assert result.acknowledged == 10 and result.overruns == 4 and result.unacknowledged == 0
 
@@ -139,7 +139,7 @@ def test_overruns_kept_in_a_disk_buffer_are_reported_after_a_restart(tmp_path: P
     sink = Sink()
     with serve(sink) as (port, _), DiskBuffer(tmp_path, max_bytes=1 << 20, owner="gb1") as store:
         result = run_bounded(client(port, store=store), iter(()))
-    assert sink.gaps == [(2, 3, "buffer_full")]
+    assert sink.gaps == [(2, 3, "acquisition_overrun")]
     assert sink.applied == [0, 1, 4, 5]
     assert result.acknowledged == 4 and result.overruns == 2
 
@@ -166,7 +166,7 @@ def test_a_live_source_without_tacho_stamps_the_speed_estimated_from_the_mesh() 
         channel=0,
         tacho_channel=None,
         new_cutter=lambda: EdgeCutter(
-            256, fs=FS, edges=SteadyEdges(fs=FS, rpm=1000.0), measured=False
+            256, fs=FS, edges=SteadyEdges(fs=FS, rpm=1000.0, samples_per_rev=256), measured=False
         ),
         revolution_frames=FS * 60 / 1000.0,
         speed_rpm=1000.0,

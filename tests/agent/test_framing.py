@@ -14,6 +14,7 @@ from gearwatch.agent.framing import (
     cut_by_tacho,
     cut_revolutions,
     frame_recording,
+    revolution_half_width,
 )
 from gearwatch.agent.recordings import Recording, load_recording
 
@@ -104,11 +105,12 @@ def test_constant_speed_fractional_revolution_recovers_the_order(
     n = np.arange(int(12 * rev_len))
     samples = np.sin(2 * np.pi * 20 * n / rev_len) + 0.5 * np.cos(2 * np.pi * 7 * n / rev_len)
     revs = cut_revolutions(samples, Framing(samples_per_rev=spr, fs=fs, rpm=rpm))
-    revolution = START / rev_len + np.arange(len(revs) * spr) / spr  # in revolutions
+    start = revolution_half_width(rev_len, spr) - 1  # START unless downsampling widens the kernel
+    revolution = start / rev_len + np.arange(len(revs) * spr) / spr  # in revolutions
     expected = np.sin(2 * np.pi * 20 * revolution) + 0.5 * np.cos(2 * np.pi * 7 * revolution)
     assert len(revs) == 11
     np.testing.assert_allclose(revs.block.ravel(), expected, atol=1e-3)
-    covered = math.ceil(START + len(revs) * rev_len) - START
+    covered = math.ceil(start + len(revs) * rev_len) - start
     assert revs.dropped_samples == n.size - covered
 
 
@@ -222,7 +224,7 @@ def test_tacho_edge_noise_does_not_fire_twice() -> None:
     )
     crossings = np.count_nonzero((tacho[:-1] < 0.5) & (tacho[1:] >= 0.5))
     assert crossings > 12  # the naive count is wrong
-    revs = cut_by_tacho(np.zeros(phase.size), tacho, fs=10_000.0, samples_per_rev=64)
+    revs = cut_by_tacho(np.zeros(phase.size), tacho, fs=10_000.0, samples_per_rev=1000)
     assert len(revs) == 11  # 12 pulses, 11 revolutions between them
 
 

@@ -61,7 +61,9 @@ def test_steady_speed_cutter_equals_cutting_the_whole_recording(sizes: list[int]
     rng = np.random.default_rng(1)
     signal = np.sin(np.arange(20_000) * 0.07) + 0.1 * rng.standard_normal(20_000)
     whole = cut_revolutions(signal, Framing(samples_per_rev=256, fs=FS, rpm=1234.0))
-    cutter = EdgeCutter(256, fs=FS, edges=SteadyEdges(fs=FS, rpm=1234.0), measured=False)
+    cutter = EdgeCutter(
+        256, fs=FS, edges=SteadyEdges(fs=FS, rpm=1234.0, samples_per_rev=256), measured=False
+    )
     cut = in_pieces(cutter, signal, None, sizes)
     assert cut.rows.shape == whole.block.shape and len(whole) == 41
     np.testing.assert_allclose(cut.rows, whole.block, rtol=0, atol=1e-12)
@@ -98,9 +100,12 @@ def test_a_long_tacho_stream_is_cut_with_bounded_memory_and_a_fixed_level() -> N
         len(cutter.push(vibration[i : i + 1000], tacho[i : i + 1000])) for i in range(0, n, 1000)
     ]
     total = sum(counts) + len(cutter.finish())
-    assert total == len(np.arange(51, n, period)) - 1
+    # as many as cutting the whole recording: all between the edges but the first, whose
+    # kernel (100 samples either side at 400 → 64) would reach before the first sample
+    whole = cut_by_tacho(vibration, tacho, fs=FS, samples_per_rev=64, level=2.5)
+    assert total == len(whole) == len(np.arange(51, n, period)) - 2
     assert cutter._buffer.size < 3 * period
-    assert cutter.dropped_samples < 2 * period
+    assert cutter.dropped_samples <= whole.dropped_samples < 3 * period
 
 
 def test_a_stopped_machine_is_passed_over_and_the_next_pulses_are_used() -> None:

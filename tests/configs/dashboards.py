@@ -82,6 +82,7 @@ _GAUGES = (
     "gearwatch_last_revolution_timestamp_seconds",
     "gearwatch_assets",
     "gearwatch_connected_agents",
+    "gearwatch_asset_connected",
     "gearwatch_build_info",
 )
 _COUNTERS = (
@@ -92,6 +93,7 @@ _COUNTERS = (
     "gearwatch_frames_dropped_total",
     "gearwatch_sensor_faults_total",
     "gearwatch_operating_bin_revolutions_total",
+    "gearwatch_streams_refused_total",
 )
 _HISTOGRAMS = ("gearwatch_processing_latency_seconds",)
 

@@ -166,13 +166,15 @@ def test_severity_panels_mark_the_warning_and_the_alarm(
         assert [s["value"] for s in steps] == [None, 0.75, 1]
 
 
-def test_the_fleet_keeps_a_marked_place_for_refused_streams(
+def test_the_fleet_shows_refused_streams_by_reason(
     dashboards: dict[str, dict[str, Any]],
 ) -> None:
-    """Refused streams need a server metric (issue #15, item 1): a text panel says so meanwhile."""
+    """Refused streams (issue #15, item 1): the server's counter, per server and reason."""
     (panel,) = (p for p in iter_panels(dashboards[FLEET]) if "Refused streams" in p["title"])
-    assert panel["type"] == "text"
-    assert "needs a server metric" in panel["options"]["content"]
+    assert panel["type"] == "timeseries"
+    (target,) = panel["targets"]
+    assert "gearwatch_streams_refused_total" in target["expr"]
+    assert "reason" in target["legendFormat"]
 
 
 def test_every_asset_panel_selects_the_asset(dashboards: dict[str, dict[str, Any]]) -> None:

@@ -31,6 +31,8 @@ from tests.configs.dashboards import (
 )
 
 SEVERITIES = {"page", "warning"}
+SERVER_WIDE = {"GearwatchServerDown", "GearwatchStreamsRefused"}
+"""Alerts about a whole server (a refused stream has no asset label: its ids are untrusted)."""
 DEPLOYMENT_DOC = REPO / "docs" / "deployment.md"
 
 
@@ -207,6 +209,11 @@ MUTATIONS: dict[str, tuple[str, Callable[[dict[str, Any]], None], str]] = {
         _without_for,
         "a sensor fault that persists fires",
     ),
+    "GearwatchStreamsRefused without for": (
+        "GearwatchStreamsRefused",
+        _without_for,
+        "an agent refused continuously fires",
+    ),
 }
 
 
@@ -247,7 +254,7 @@ def test_alerts_are_camel_case_with_severity_and_annotations() -> None:
         annotations = rule.get("annotations", {})
         for key in ("summary", "description", "runbook"):
             assert annotations.get(key), f"{name}: no {key} annotation"
-        assert "$labels.asset" in annotations["summary"] or name == "GearwatchServerDown", name
+        assert "$labels.asset" in annotations["summary"] or name in SERVER_WIDE, name
 
 
 def test_only_the_gear_fault_pages() -> None:
@@ -267,6 +274,7 @@ def test_the_expected_alerts_exist_and_are_debounced() -> None:
         "GearwatchDetectorErrors",
         "GearwatchServerDown",
         "GearwatchSensorFault",
+        "GearwatchStreamsRefused",
     }
     assert expected <= {rule["alert"] for rule in alerts(rules)}
     for rule in alerts(rules):
@@ -305,7 +313,7 @@ def test_every_alert_has_promtool_unit_tests() -> None:
                 if check.get("exp_alerts"):
                     # Firing checks name the asset (except the server-wide alert).
                     for exp in check["exp_alerts"]:
-                        if check["alertname"] != "GearwatchServerDown":
+                        if check["alertname"] not in SERVER_WIDE:
                             assert "asset" in exp["exp_labels"], (path, case["name"])
     missing = {rule["alert"] for rule in alerts(load_rules())} - tested
     assert not missing, f"alerts without a promtool unit test: {sorted(missing)}"

@@ -51,6 +51,14 @@ def test_package_and_services_are_the_contract() -> None:
     ingest = ingest_pb2.DESCRIPTOR.services_by_name["Ingest"].methods_by_name["Stream"]
     assert ingest.client_streaming and ingest.server_streaming
     admin = ingest_pb2.DESCRIPTOR.services_by_name["Admin"]
-    assert set(admin.methods_by_name) == {"Relearn", "Status", "ImportBaseline", "Evidence"}
+    assert set(admin.methods_by_name) == {
+        "Relearn",
+        "Status",
+        "ImportBaseline",
+        "Evidence",
+        "UndoRelearn",
+        "History",
+        "ResetNumbering",
+    }
     assert hasattr(ingest_pb2_grpc, "IngestStub") and hasattr(ingest_pb2_grpc, "AdminStub")
     assert ingest_pb2.Frame.DESCRIPTOR.fields_by_name["speed_rpm"].has_presence

@@ -145,7 +145,7 @@ def test_status_and_relearn_through_the_admin_service(
         line = next(line for line in status.stdout.splitlines() if line.startswith("gb "))
         assert line.split()[1:3] == ["99", "100"]  # committed sequence, revolutions
         assert "optimal_filter S_d=" in line
-        relearn = gearwatch("relearn", "gb", "--server", server)
+        relearn = gearwatch("relearn", "gb", "--yes", "--server", server)
         assert relearn.returncode == 0, relearn.stderr
         m = scrape(app)
         assert (
@@ -154,7 +154,7 @@ def test_status_and_relearn_through_the_admin_service(
         )
         assert ("gearwatch_threshold", (("asset", "gb"), ("detector", "optimal_filter"))) not in m
         assert _get(m, "gearwatch_revolutions_total", asset="gb") == 100  # life count kept
-        unknown = gearwatch("relearn", "nope", "--server", server)
+        unknown = gearwatch("relearn", "nope", "--yes", "--server", server)
         assert unknown.returncode == 1 and "NOT_FOUND" in unknown.stderr
     offline = gearwatch("status", "--state", str(state))
     assert offline.returncode == 0, offline.stderr

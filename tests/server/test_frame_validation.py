@@ -216,7 +216,8 @@ CASES = {
     "odd_bytes": Case(RejectReason.BAD_BYTE_COUNT, "gb", _odd_bytes),
     "backwards": Case(RejectReason.SEQUENCE_BACKWARDS, "gb", lambda s: frame(s - 1)),
     "refused": Case(RejectReason.UNKNOWN_ASSET, "_unknown", lambda s: frame(s, "other")),
-    "stranger": Case(RejectReason.ASSET_NOT_IN_HELLO, "_unknown", lambda s: frame(s, "x\ny")),
+    # Counted under the stream's own asset, never a claimed one (issue #13, item 9).
+    "stranger": Case(RejectReason.ASSET_NOT_IN_HELLO, "gb", lambda s: frame(s, "x\ny")),
     "unset_clock": Case(RejectReason.BAD_TIMESTAMP, "gb", lambda s: frame(s, stamp=0)),
     "future": Case(RejectReason.BAD_TIMESTAMP, "gb", lambda s: frame(s, stamp=2**62)),
     "zero_speed": Case(RejectReason.BAD_SPEED, "gb", lambda s: frame(s, speed=0.0)),

@@ -151,7 +151,7 @@ def test_damage_has_its_own_reason(app: ServerApp) -> None:
     finally:
         stream.close()
     assert dropped(app, "buffer_damaged") == 2
-    assert dropped(app, "buffer_full") is None
+    assert dropped(app, "buffer_full") == 0  # every reason exists from the start
 
 
 @pytest.mark.parametrize(
@@ -173,7 +173,7 @@ def test_a_malformed_gap_ends_the_stream_invalid_argument(
         assert message in (info.value.details() or "")
     finally:
         stream.close()
-    assert dropped(app) is None
+    assert not dropped(app)  # 0 from the start, or no series while the asset is only reserved
 
 
 TOP = 2**63 - 1
@@ -206,7 +206,7 @@ def test_a_gap_to_the_top_of_the_range_is_refused_and_the_asset_goes_on(
         assert committed(ack) == 1 and not ack.rejections
     finally:
         again.close()
-    assert dropped(app) is None
+    assert not dropped(app)  # 0 from the start, or no series while the asset is only reserved
 
 
 def test_a_gap_of_the_largest_jump_is_taken(app: ServerApp) -> None:

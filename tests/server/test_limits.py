@@ -221,8 +221,8 @@ def test_extra_stream_is_refused_at_once_while_health_and_admin_answer() -> None
     holders = [Stream(served.target) for _ in range(2)]
     extra: Stream | None = None
     try:
-        for s in holders:
-            s.hello()
+        for i, s in enumerate(holders):
+            s.hello(f"gb{i + 1}")  # one stream per asset: each holder its own
             assert s.reply().WhichOneof("kind") == "welcome"
         # Opened only once both slots are taken (streams opened together race for them).
         # The extra agent has sent nothing at all: it is refused before its Hello.
@@ -240,7 +240,7 @@ def test_extra_stream_is_refused_at_once_while_health_and_admin_answer() -> None
         holders.pop().close()
         for _ in range(50):  # bounded: the server notices the closed stream quickly
             retry = Stream(served.target)
-            retry.hello()
+            retry.hello("gb3")
             try:
                 assert retry.reply().WhichOneof("kind") == "welcome"
                 break

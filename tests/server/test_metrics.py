@@ -14,6 +14,8 @@ from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
 
 from gearwatch.plugins.detector import DetectorResults, Phase
+from gearwatch.server.frames import RejectReason
+from gearwatch.server.gaps import GAP_REASONS
 from gearwatch.server.metrics import LATENCY_BUCKETS, ServerMetrics
 from gearwatch.server.metrics_http import MetricsHttpServer, start_metrics_http
 from gearwatch.server.pipeline import AssetPipeline, Scored
@@ -217,7 +219,9 @@ def test_rejections_per_reason_and_refused_assets(metrics: ServerMetrics) -> Non
     metrics.board.reject("gearbox-01", "wrong_length")
     metrics.board.reject("intruder", "unknown_asset")
     rejected = _values(metrics, "gearwatch_frames_rejected_total")
+    # A served asset has every reason from the start (0 until it happens).
     assert rejected == {
+        **{("gearbox-01", reason.value): 0.0 for reason in RejectReason},
         ("gearbox-01", "non_finite"): 2.0,
         ("gearbox-01", "wrong_length"): 1.0,
         ("intruder", "unknown_asset"): 1.0,
@@ -229,10 +233,11 @@ def test_rejections_per_reason_and_refused_assets(metrics: ServerMetrics) -> Non
 
 def test_dropped_frames(metrics: ServerMetrics) -> None:
     metrics.board.ensure_asset("gearbox-01", ["kurtosis"])
-    assert _values(metrics, "gearwatch_frames_dropped_total") == {}
-    metrics.board.drop("gearbox-01", "agent_buffer_full", frames=5)
+    zeros = {("gearbox-01", reason): 0.0 for reason in GAP_REASONS.values()}
+    assert _values(metrics, "gearwatch_frames_dropped_total") == zeros
+    metrics.board.drop("gearbox-01", "buffer_full", frames=5)
     dropped = _values(metrics, "gearwatch_frames_dropped_total")
-    assert dropped == {("gearbox-01", "agent_buffer_full"): 5.0}
+    assert dropped == {**zeros, ("gearbox-01", "buffer_full"): 5.0}
 
 
 def test_connected_agents(metrics: ServerMetrics) -> None:
@@ -360,9 +365,7 @@ def test_ensure_asset_follows_a_changed_pipeline(metrics: ServerMetrics) -> None
     metrics.board.reject("gearbox-01", "non_finite")
     metrics.board.ensure_asset("gearbox-01", ["kurtosis"], revolutions=5, last_timestamp=12.5)
     assert set(_values(metrics, "gearwatch_cdd")) == {("gearbox-01", "kurtosis")}
-    assert _values(metrics, "gearwatch_frames_rejected_total") == {
-        ("gearbox-01", "non_finite"): 1.0
-    }
+    assert _values(metrics, "gearwatch_frames_rejected_total")[("gearbox-01", "non_finite")] == 1.0
     assert _values(metrics, "gearwatch_last_revolution_timestamp_seconds") == {
         ("gearbox-01",): 12.5
     }

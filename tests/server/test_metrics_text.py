@@ -10,7 +10,8 @@ import pytest
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
 
-from gearwatch.server.metrics import ServerMetrics, _Families
+from gearwatch.server.metrics import ServerMetrics
+from gearwatch.server.metrics_families import AssetFamilies
 from gearwatch.server.metrics_http import MetricsHttpServer, start_metrics_http
 from gearwatch.server.metrics_text import family_lines, reference_lines
 
@@ -87,7 +88,7 @@ def test_the_lines_are_byte_for_byte_what_prometheus_client_writes() -> None:
     board.sensor_faults('gb-"odd"\\id', {"flatline": 2})
     assets, _ = board._snapshot()
     for name, values in assets.items():
-        families = _Families()
+        families = AssetFamilies()
         families.add_asset(name, values)
         assert family_lines(families.all()) == reference_lines(families.all())
 

@@ -116,7 +116,7 @@ def test_the_server_command_exits_2_and_relearn_state_is_the_remedy(tmp_path: Pa
     assert "detector 'optimal_filter'" in done.stderr
     assert "params.relative false → true" in done.stderr
     state = str(tmp_path / "state.sqlite")
-    remedy = gearwatch("relearn", "gb", "--state", state)
+    remedy = gearwatch("relearn", "gb", "--yes", "--state", state)
     assert remedy.returncode == 0, remedy.stderr
     with _server(config) as app:  # starts; the asset learns anew under the new parameters
         metrics = scrape(app)
@@ -139,7 +139,7 @@ def test_relearn_shows_the_learning_phase_only_in_status_and_after_a_restart(
         assert _sample(metrics, "gearwatch_cdd") == 1.0
         assert (_sample(metrics, "gearwatch_threshold") or 0.0) > 0
         server = f"127.0.0.1:{app.grpc_port}"
-        relearn = gearwatch("relearn", "gb", "--server", server)
+        relearn = gearwatch("relearn", "gb", "--yes", "--server", server)
         assert relearn.returncode == 0, relearn.stderr
 
         live = gearwatch("status", "--server", server, "--json")

@@ -85,7 +85,8 @@ def test_a_flipped_byte_of_s_d_is_refused_naming_the_asset(tmp_path: Path) -> No
     assert status.returncode == 2
     assert f"asset {damaged!r}" in status.stderr and "checksum" in status.stderr
 
-    remedy = gearwatch("relearn", damaged, "--state", str(path))  # what the message proposes
+    # what the message proposes (--yes: no terminal to confirm on)
+    remedy = gearwatch("relearn", damaged, "--yes", "--state", str(path))
     assert remedy.returncode == 0, remedy.stderr
     with SqliteStateStore(path) as store:
         records = store.load_all()
@@ -153,7 +154,7 @@ def test_a_second_server_on_the_same_file_is_refused(tmp_path: Path) -> None:
         assert done.returncode == 2, done.stderr
         assert f"{path} is in use by {holder}" in done.stderr
 
-        relearn = gearwatch("relearn", "gb", "--state", str(path))
+        relearn = gearwatch("relearn", "gb", "--yes", "--state", str(path))
         assert relearn.returncode == 2
         assert f"{path} is in use by {holder}" in relearn.stderr
         assert "--server" in relearn.stderr

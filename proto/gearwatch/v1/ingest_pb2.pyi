@@ -225,3 +225,103 @@ class DetectorStatus(_message.Message):
     threshold: float
     cdd: int
     def __init__(self, name: _Optional[str] = ..., phase: _Optional[str] = ..., learning_progress: _Optional[float] = ..., threshold: _Optional[float] = ..., cdd: _Optional[int] = ...) -> None: ...
+
+class UndoRelearnRequest(_message.Message):
+    __slots__ = ("asset",)
+    ASSET_FIELD_NUMBER: _ClassVar[int]
+    asset: str
+    def __init__(self, asset: _Optional[str] = ...) -> None: ...
+
+class UndoRelearnResponse(_message.Message):
+    __slots__ = ("detectors", "undone_record")
+    DETECTORS_FIELD_NUMBER: _ClassVar[int]
+    UNDONE_RECORD_FIELD_NUMBER: _ClassVar[int]
+    detectors: _containers.RepeatedScalarFieldContainer[str]
+    undone_record: int
+    def __init__(self, detectors: _Optional[_Iterable[str]] = ..., undone_record: _Optional[int] = ...) -> None: ...
+
+class HistoryRequest(_message.Message):
+    __slots__ = ("asset",)
+    ASSET_FIELD_NUMBER: _ClassVar[int]
+    asset: str
+    def __init__(self, asset: _Optional[str] = ...) -> None: ...
+
+class HistoryResponse(_message.Message):
+    __slots__ = ("records", "kept_per_asset")
+    RECORDS_FIELD_NUMBER: _ClassVar[int]
+    KEPT_PER_ASSET_FIELD_NUMBER: _ClassVar[int]
+    records: _containers.RepeatedCompositeFieldContainer[AuditRecord]
+    kept_per_asset: int
+    def __init__(self, records: _Optional[_Iterable[_Union[AuditRecord, _Mapping]]] = ..., kept_per_asset: _Optional[int] = ...) -> None: ...
+
+class AuditRecord(_message.Message):
+    __slots__ = ("id", "time_unix_nano", "identity", "action", "outcome", "detail", "detectors", "undoable")
+    class Action(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        ACTION_UNSPECIFIED: _ClassVar[AuditRecord.Action]
+        RELEARN: _ClassVar[AuditRecord.Action]
+        IMPORT_BASELINE: _ClassVar[AuditRecord.Action]
+        UNDO_RELEARN: _ClassVar[AuditRecord.Action]
+        RESET_NUMBERING: _ClassVar[AuditRecord.Action]
+    ACTION_UNSPECIFIED: AuditRecord.Action
+    RELEARN: AuditRecord.Action
+    IMPORT_BASELINE: AuditRecord.Action
+    UNDO_RELEARN: AuditRecord.Action
+    RESET_NUMBERING: AuditRecord.Action
+    class Outcome(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        OUTCOME_UNSPECIFIED: _ClassVar[AuditRecord.Outcome]
+        DONE: _ClassVar[AuditRecord.Outcome]
+        FAILED: _ClassVar[AuditRecord.Outcome]
+        UNCONFIRMED: _ClassVar[AuditRecord.Outcome]
+    OUTCOME_UNSPECIFIED: AuditRecord.Outcome
+    DONE: AuditRecord.Outcome
+    FAILED: AuditRecord.Outcome
+    UNCONFIRMED: AuditRecord.Outcome
+    ID_FIELD_NUMBER: _ClassVar[int]
+    TIME_UNIX_NANO_FIELD_NUMBER: _ClassVar[int]
+    IDENTITY_FIELD_NUMBER: _ClassVar[int]
+    ACTION_FIELD_NUMBER: _ClassVar[int]
+    OUTCOME_FIELD_NUMBER: _ClassVar[int]
+    DETAIL_FIELD_NUMBER: _ClassVar[int]
+    DETECTORS_FIELD_NUMBER: _ClassVar[int]
+    UNDOABLE_FIELD_NUMBER: _ClassVar[int]
+    id: int
+    time_unix_nano: int
+    identity: str
+    action: AuditRecord.Action
+    outcome: AuditRecord.Outcome
+    detail: str
+    detectors: _containers.RepeatedCompositeFieldContainer[AuditDetector]
+    undoable: bool
+    def __init__(self, id: _Optional[int] = ..., time_unix_nano: _Optional[int] = ..., identity: _Optional[str] = ..., action: _Optional[_Union[AuditRecord.Action, str]] = ..., outcome: _Optional[_Union[AuditRecord.Outcome, str]] = ..., detail: _Optional[str] = ..., detectors: _Optional[_Iterable[_Union[AuditDetector, _Mapping]]] = ..., undoable: _Optional[bool] = ...) -> None: ...
+
+class AuditDetector(_message.Message):
+    __slots__ = ("name", "phase_before", "threshold_before", "cdd_before", "threshold_after", "phase_after")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    PHASE_BEFORE_FIELD_NUMBER: _ClassVar[int]
+    THRESHOLD_BEFORE_FIELD_NUMBER: _ClassVar[int]
+    CDD_BEFORE_FIELD_NUMBER: _ClassVar[int]
+    THRESHOLD_AFTER_FIELD_NUMBER: _ClassVar[int]
+    PHASE_AFTER_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    phase_before: str
+    threshold_before: float
+    cdd_before: int
+    threshold_after: float
+    phase_after: str
+    def __init__(self, name: _Optional[str] = ..., phase_before: _Optional[str] = ..., threshold_before: _Optional[float] = ..., cdd_before: _Optional[int] = ..., threshold_after: _Optional[float] = ..., phase_after: _Optional[str] = ...) -> None: ...
+
+class ResetNumberingRequest(_message.Message):
+    __slots__ = ("asset",)
+    ASSET_FIELD_NUMBER: _ClassVar[int]
+    asset: str
+    def __init__(self, asset: _Optional[str] = ...) -> None: ...
+
+class ResetNumberingResponse(_message.Message):
+    __slots__ = ("had_committed", "previous_sequence")
+    HAD_COMMITTED_FIELD_NUMBER: _ClassVar[int]
+    PREVIOUS_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    had_committed: bool
+    previous_sequence: int
+    def __init__(self, had_committed: _Optional[bool] = ..., previous_sequence: _Optional[int] = ...) -> None: ...

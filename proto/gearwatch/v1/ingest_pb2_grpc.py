@@ -136,6 +136,21 @@ class AdminStub:
                 request_serializer=gearwatch_dot_v1_dot_ingest__pb2.EvidenceRequest.SerializeToString,
                 response_deserializer=gearwatch_dot_v1_dot_ingest__pb2.EvidenceResponse.FromString,
                 _registered_method=True)
+        self.UndoRelearn = channel.unary_unary(
+                '/gearwatch.v1.Admin/UndoRelearn',
+                request_serializer=gearwatch_dot_v1_dot_ingest__pb2.UndoRelearnRequest.SerializeToString,
+                response_deserializer=gearwatch_dot_v1_dot_ingest__pb2.UndoRelearnResponse.FromString,
+                _registered_method=True)
+        self.History = channel.unary_unary(
+                '/gearwatch.v1.Admin/History',
+                request_serializer=gearwatch_dot_v1_dot_ingest__pb2.HistoryRequest.SerializeToString,
+                response_deserializer=gearwatch_dot_v1_dot_ingest__pb2.HistoryResponse.FromString,
+                _registered_method=True)
+        self.ResetNumbering = channel.unary_unary(
+                '/gearwatch.v1.Admin/ResetNumbering',
+                request_serializer=gearwatch_dot_v1_dot_ingest__pb2.ResetNumberingRequest.SerializeToString,
+                response_deserializer=gearwatch_dot_v1_dot_ingest__pb2.ResetNumberingResponse.FromString,
+                _registered_method=True)
 
 
 class AdminServicer:
@@ -177,6 +192,40 @@ class AdminServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def UndoRelearn(self, request, context):
+        """Restore the baseline that the asset's last Relearn or ImportBaseline
+        replaced (kept in the server's audit file, one per asset), as an
+        ImportBaseline of it would: the asset monitors against it from its next
+        revolution, and the kept copy is used up. FAILED_PRECONDITION with the
+        reason if none is kept (never learned, already undone, or the server
+        keeps no audit trail), INVALID_ARGUMENT if it no longer fits the asset's
+        pipeline, NOT_FOUND if the server knows no such asset.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def History(self, request, context):
+        """The audit trail of an asset's operator actions (Relearn, ImportBaseline,
+        UndoRelearn, ResetNumbering), oldest first, a bounded number per asset.
+        FAILED_PRECONDITION if the server keeps no audit trail, DATA_LOSS if its
+        audit file is damaged, NOT_FOUND if the server knows no such asset and
+        has no record of it.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def ResetNumbering(self, request, context):
+        """Forget an asset's committed position (its learned baseline, counters and
+        evidence are kept), so an agent whose numbering restarted (a replaced
+        agent box with a fresh buffer) or that is wedged near 2^63-1 is accepted
+        again from its next frame. NOT_FOUND if the server knows no such asset.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_AdminServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -199,6 +248,21 @@ def add_AdminServicer_to_server(servicer, server):
                     servicer.Evidence,
                     request_deserializer=gearwatch_dot_v1_dot_ingest__pb2.EvidenceRequest.FromString,
                     response_serializer=gearwatch_dot_v1_dot_ingest__pb2.EvidenceResponse.SerializeToString,
+            ),
+            'UndoRelearn': grpc.unary_unary_rpc_method_handler(
+                    servicer.UndoRelearn,
+                    request_deserializer=gearwatch_dot_v1_dot_ingest__pb2.UndoRelearnRequest.FromString,
+                    response_serializer=gearwatch_dot_v1_dot_ingest__pb2.UndoRelearnResponse.SerializeToString,
+            ),
+            'History': grpc.unary_unary_rpc_method_handler(
+                    servicer.History,
+                    request_deserializer=gearwatch_dot_v1_dot_ingest__pb2.HistoryRequest.FromString,
+                    response_serializer=gearwatch_dot_v1_dot_ingest__pb2.HistoryResponse.SerializeToString,
+            ),
+            'ResetNumbering': grpc.unary_unary_rpc_method_handler(
+                    servicer.ResetNumbering,
+                    request_deserializer=gearwatch_dot_v1_dot_ingest__pb2.ResetNumberingRequest.FromString,
+                    response_serializer=gearwatch_dot_v1_dot_ingest__pb2.ResetNumberingResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -310,6 +374,87 @@ class Admin:
             '/gearwatch.v1.Admin/Evidence',
             gearwatch_dot_v1_dot_ingest__pb2.EvidenceRequest.SerializeToString,
             gearwatch_dot_v1_dot_ingest__pb2.EvidenceResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def UndoRelearn(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/gearwatch.v1.Admin/UndoRelearn',
+            gearwatch_dot_v1_dot_ingest__pb2.UndoRelearnRequest.SerializeToString,
+            gearwatch_dot_v1_dot_ingest__pb2.UndoRelearnResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def History(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/gearwatch.v1.Admin/History',
+            gearwatch_dot_v1_dot_ingest__pb2.HistoryRequest.SerializeToString,
+            gearwatch_dot_v1_dot_ingest__pb2.HistoryResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ResetNumbering(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/gearwatch.v1.Admin/ResetNumbering',
+            gearwatch_dot_v1_dot_ingest__pb2.ResetNumberingRequest.SerializeToString,
+            gearwatch_dot_v1_dot_ingest__pb2.ResetNumberingResponse.FromString,
             options,
             channel_credentials,
             insecure,
