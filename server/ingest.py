@@ -486,6 +486,8 @@ class Ingest:
             If the bytes are not a valid baseline, or it does not fit (why).
         """
         served = self._served.peek(asset)
+        if served is None and self._store.load(asset) is not None:  # stored, not loaded yet
+            served = self._served.get(asset)
         pipeline_config = self._config.pipeline_for(asset)
         if served is None or pipeline_config is None:
             raise AssetNotFoundError(f"no asset {asset!r} on this server")
