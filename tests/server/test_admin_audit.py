@@ -131,6 +131,23 @@ def test_relearn_is_audited_and_undo_brings_back_the_learned_s_d(tmp_path: Path,
     ]
 
 
+def test_undo_after_a_restart_before_the_agent_reconnects(tmp_path: Path) -> None:
+    """The operator's usual order: relearn, regret it later, undo with no agent connected."""
+    config = _config(tmp_path)
+    rows = _rows(LEARN + 10, 7)
+    with _server(config) as app:
+        _send(app, 0, rows[: LEARN + 5])
+        learned = _detector(app)
+        _call(app, "Relearn", ingest_pb2.RelearnRequest(asset="gb"))
+    with _server(config) as app:  # no stream has opened since the restart
+        undo = _call(app, "UndoRelearn", ingest_pb2.UndoRelearnRequest(asset="gb"))
+        assert isinstance(undo, ingest_pb2.UndoRelearnResponse)
+        assert list(undo.detectors) == ["optimal_filter"]
+        _send(app, LEARN + 5, rows[LEARN + 5 : LEARN + 6])
+        restored = _detector(app)
+        assert (restored.phase, restored.threshold) == ("monitoring", learned.threshold)
+
+
 def test_undo_with_nothing_learned_is_refused_with_the_reason(tmp_path: Path) -> None:
     with _server(_config(tmp_path)) as app:
         _send(app, 0, _rows(5, 1))  # still learning: a relearn replaces nothing learned
