@@ -139,8 +139,10 @@ class Footprint:
             (budget.memory_bytes, self.memory_fixed, self.memory_per_sample),
             (budget.state_bytes, self.state_fixed, self.state_per_sample),
         ):
-            if slope > 0:
-                longest = min(longest, math.floor((room - fixed) / slope))
+            if fixed + slope * longest <= room:
+                continue  # (the quotient of a tiny slope would overflow)
+            # over the budget: with no slope no length fits, and the shortest is given
+            longest = math.floor((room - fixed) / slope) if slope > 0 else MIN_SAMPLES_PER_REV
         return max(longest, MIN_SAMPLES_PER_REV)
 
 

@@ -311,7 +311,7 @@ class StreamAdmission:
             )
         new = [a for a in assets if a not in self._existing and a not in self._reserved]
         room = self.max_assets - len(self._existing) - len(self._reserved)
-        if len(new) > room:
+        if new and len(new) > room:  # room < 0 if more were configured or stored than the cap
             raise TooManyAssetsError(
                 f"asset {new[max(room, 0)]!r} would be one more than this server's limit of "
                 f"{self.max_assets} assets (admission.max_assets)"
