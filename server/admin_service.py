@@ -50,7 +50,8 @@ ADMIN_SERVICE_NAME: str = _ADMIN_SERVICE.full_name
 class DetectorStatusData:
     """One detector of an asset, as `AdminHandler.status` reports it.
 
-    ``threshold`` is NaN while not learned; ``cdd`` is the last revolution's decision.
+    ``threshold`` is NaN while not learned; ``cdd`` is the last revolution's decision;
+    ``channel`` the vibration channel whose pipeline it is of ("" for the default one).
     """
 
     name: str
@@ -58,6 +59,7 @@ class DetectorStatusData:
     learning_progress: float
     threshold: float
     cdd: int
+    channel: str = ""
 
 
 @dataclass(frozen=True)
@@ -341,6 +343,7 @@ def _asset_status(row: AssetStatusData) -> ingest_pb2.AssetStatus:
                 learning_progress=d.learning_progress,
                 threshold=d.threshold,
                 cdd=d.cdd,
+                channel=d.channel,
             )
             for d in row.detectors
         ],

@@ -98,7 +98,10 @@ def _snapshots(row: AssetStatusData | None) -> tuple[DetectorSnapshot, ...]:
         return ()
     return tuple(
         DetectorSnapshot(
-            d.name, d.phase, d.threshold if math.isfinite(d.threshold) else None, d.cdd
+            d.name if not d.channel else f"{d.channel}:{d.name}",  # a channel's: one per channel
+            d.phase,
+            d.threshold if math.isfinite(d.threshold) else None,
+            d.cdd,
         )
         for d in row.detectors
     )

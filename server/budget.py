@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from gearwatch.common.wire import MAX_SAMPLES_PER_REV, MIN_SAMPLES_PER_REV
+from gearwatch.server.frames import DEFAULT_MAX_CHANNELS
 from gearwatch.server.pipeline import AssetPipeline
 from gearwatch.server.pipeline_config import PipelineConfig
 from gearwatch.server.plugin_host import PluginHost
@@ -102,11 +103,17 @@ class AssetBudget:
     max_samples_per_rev : int or None
         A revolution length to allow instead of the derived one (None:
         derive it). Never above the wire's 1,048,576.
+    max_channels : int
+        Vibration channels the asset may have (`gearwatch.v1.Frame.channel`).
+        Each channel is a pipeline of its own held to the three limits above,
+        so an asset may cost ``max_channels`` times them; the default 16 is
+        derived from the scrape budget (`gearwatch.server.frames.DEFAULT_MAX_CHANNELS`).
     """
 
     memory_bytes: int = DEFAULT_MEMORY_BYTES
     state_bytes: int = DEFAULT_STATE_BYTES
     max_samples_per_rev: int | None = None
+    max_channels: int = DEFAULT_MAX_CHANNELS
 
 
 @dataclass(frozen=True)

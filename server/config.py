@@ -311,7 +311,9 @@ def _bytes(section: Mapping[str, Any], key: str, default: int, where: str) -> in
 
 
 def _asset_budget(data: Any, where: str) -> AssetBudget:
-    section = _section(data, where, {"memory_bytes", "state_bytes", "max_samples_per_rev"})
+    section = _section(
+        data, where, {"memory_bytes", "state_bytes", "max_samples_per_rev", "max_channels"}
+    )
     default = AssetBudget()
     spr = section.get("max_samples_per_rev")
     return AssetBudget(
@@ -320,6 +322,9 @@ def _asset_budget(data: Any, where: str) -> AssetBudget:
         max_samples_per_rev=None
         if spr is None
         else _int(spr, f"{where}.max_samples_per_rev", MIN_SAMPLES_PER_REV, MAX_SAMPLES_PER_REV),
+        max_channels=_int(
+            section.get("max_channels", default.max_channels), f"{where}.max_channels", 1, 1024
+        ),
     )
 
 

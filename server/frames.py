@@ -31,7 +31,7 @@ from __future__ import annotations
 import enum
 import math
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -50,6 +50,8 @@ from gearwatch.v1 import ingest_pb2
 
 __all__ = [
     "ASSET_METADATA_KEY",
+    "CHANNEL_SEPARATOR",
+    "DEFAULT_MAX_CHANNELS",
     "EARLIEST_TIMESTAMP_NS",
     "MAX_CLOCK_AHEAD_SECONDS",
     "MAX_FIRST_SEQUENCE",
@@ -68,11 +70,14 @@ __all__ = [
     "Rejection",
     "StreamValidator",
     "ValidFrame",
+    "channel_key",
     "check_asset_id",
+    "check_channel_id",
     "decode_frame",
     "decode_samples",
     "parse_hello",
     "sequence_problem",
+    "split_channel_key",
 ]
 
 PROTOCOL_VERSION = int(ingest_pb2.PROTOCOL_VERSION_1)
@@ -104,6 +109,16 @@ goes on with its own numbers. Half the range is left above it, which takes
 2**30 frames of maximum jumps to use up.
 """
 
+DEFAULT_MAX_CHANNELS = 16
+"""Vibration channels an asset may have by default (``asset_budget.max_channels``).
+
+Each channel is a pipeline of its own, within the per-asset budget
+(`gearwatch.server.budget`), and a set of series of its own: the scrape
+budget of docs/security.md (2,000 assets of 34 series rendered in 0.27 s)
+multiplied by 16 is 4.3 s, under half of Prometheus' 10 s scrape timeout (32
+would take 8.6 s); a test rig's four or eight accelerometers fit.
+"""
+
 MAX_SPEED_RPM = 1e6
 """The fastest shaft accepted: above it the value is a wrong unit or garbage."""
 
@@ -124,6 +139,65 @@ class RejectReason(enum.StrEnum):
     BAD_TIMESTAMP = "bad_timestamp"
     BAD_SPEED = "bad_speed"
     SEQUENCE_OUT_OF_RANGE = "sequence_out_of_range"
+    BAD_CHANNEL = "bad_channel"
+    TOO_MANY_CHANNELS = "too_many_channels"
+
+
+CHANNEL_SEPARATOR = "#"
+"""Joins an asset id and a channel id into the key of the channel's pipeline and store row.
+
+``#`` cannot appear in an asset id (`check_asset_id`) nor in a channel id, so
+``ASSET#CHANNEL`` never collides with an asset; the default channel's key is
+the asset id itself, so state written before channels existed loads unchanged.
+"""
+
+_MAX_CHANNEL_ID = 32
+_CHANNEL_FIRST = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789")
+_CHANNEL_CHARS = _CHANNEL_FIRST | frozenset("._-")
+
+
+def check_channel_id(channel: str) -> str | None:
+    """Why ``channel`` is no valid channel id, or None if it is one ("" is the default channel).
+
+    A channel id is 1 to 32 ASCII letters, digits and ``._-``, starting with a
+    letter or digit: it becomes the ``channel`` metric label and part of a
+    store key (`channel_key`).
+
+    Examples
+    --------
+    >>> check_channel_id("drive_end") is None, check_channel_id("") is None
+    (True, True)
+    >>> check_channel_id("-x")
+    "channel '-x' must start with a letter or digit"
+    """
+    if not channel:
+        return None
+    if len(channel) > _MAX_CHANNEL_ID:
+        return f"channel {_excerpt(channel)} is longer than {_MAX_CHANNEL_ID} characters"
+    if channel[0] not in _CHANNEL_FIRST:
+        return f"channel {channel!r} must start with a letter or digit"
+    if not set(channel) <= _CHANNEL_CHARS:
+        return f"channel {channel!r} may hold only letters, digits and '._-'"
+    return None
+
+
+def channel_key(asset: str, channel: str) -> str:
+    """The key of an asset's channel: the asset id for the default channel, else ``ASSET#CHANNEL``.
+
+    >>> channel_key("gb1", ""), channel_key("gb1", "drive_end")
+    ('gb1', 'gb1#drive_end')
+    """
+    return f"{asset}{CHANNEL_SEPARATOR}{channel}" if channel else asset
+
+
+def split_channel_key(key: str) -> tuple[str, str]:
+    """``(asset, channel)`` of a `channel_key` ("" for the default channel).
+
+    >>> split_channel_key("gb1#drive_end"), split_channel_key("gb1")
+    (('gb1', 'drive_end'), ('gb1', ''))
+    """
+    asset, _, channel = key.partition(CHANNEL_SEPARATOR)
+    return asset, channel
 
 
 @dataclass(frozen=True)
@@ -144,6 +218,8 @@ class ValidFrame:
         The revolution, read-only (detectors must not modify their input).
     load : float or None
         The operating load in the plant's unit for the asset, ``None`` if unknown.
+    channel : str
+        The asset's vibration channel ("" for its default one).
     """
 
     asset: str
@@ -152,6 +228,7 @@ class ValidFrame:
     speed_rpm: float | None
     samples: NDArray[np.float64]
     load: float | None = None
+    channel: str = ""
 
 
 @dataclass(frozen=True)
@@ -162,6 +239,7 @@ class Rejection:
     sequence: int
     reason: RejectReason
     message: str
+    channel: str = ""
 
     def to_proto(self) -> ingest_pb2.Rejection:
         """The rejection as it travels in an ``Ack``."""
@@ -170,6 +248,7 @@ class Rejection:
             sequence=self.sequence,
             reason=self.reason.name,
             message=self.message,
+            channel=self.channel,
         )
 
 
@@ -204,9 +283,11 @@ class FrameSink(Protocol):
         ...
 
     def samples_per_rev(self, asset: str) -> int | None:
-        """The revolution length established for ``asset``, ``None`` if not known yet.
+        """The revolution length established for a channel, ``None`` if not known yet.
 
-        Once `apply` has returned for an asset this must return the length applied.
+        ``asset`` is the channel's key (`channel_key`: the asset id for its
+        default channel). Once `apply` has returned for a channel this must
+        return the length applied.
         """
         ...
 
@@ -214,7 +295,8 @@ class FrameSink(Protocol):
         """Run the detectors on ``frames`` and commit state and last sequence in one transaction.
 
         Called only with valid frames of one asset, in strictly increasing
-        sequence order, all of the established length. Returns the highest
+        sequence order, each of its channel's established length; the frames of
+        every channel are committed in that one transaction. Returns the highest
         committed sequence of the asset; the servicer acks it only after this
         returns, so an exception here means nothing was acknowledged.
         """
@@ -370,7 +452,9 @@ def decode_frame(
     """
 
     def reject(reason: RejectReason, message: str) -> Rejection:
-        return Rejection(frame.asset, frame.sequence, reason, message)
+        return Rejection(
+            frame.asset, frame.sequence, reason, message, _printable(frame.channel[:32])
+        )
 
     spr = frame.samples_per_rev
     if last_sequence is not None and frame.sequence <= last_sequence:
@@ -415,6 +499,9 @@ def decode_frame(
         load = frame.load
         if not math.isfinite(load):
             return reject(RejectReason.NON_FINITE, f"load is {load}")
+    channel_problem = check_channel_id(frame.channel)  # the newest field: checked last
+    if channel_problem is not None:
+        return reject(RejectReason.BAD_CHANNEL, channel_problem)
     return ValidFrame(
         asset=frame.asset,
         sequence=frame.sequence,
@@ -422,6 +509,7 @@ def decode_frame(
         speed_rpm=speed,
         samples=decoded.samples,
         load=load,
+        channel=frame.channel,
     )
 
 
@@ -485,8 +573,18 @@ class StreamValidator:
         `FrameSink.open_assets` for those assets: the accepted ones with their
         last committed sequence; the others are ``UNKNOWN_ASSET``.
     samples_per_rev : callable
-        `FrameSink.samples_per_rev`, asked once per asset and batch: the sink
-        stays the authority on an asset's length (a re-learn may change it).
+        `FrameSink.samples_per_rev`, asked once per channel and batch with the
+        channel's key (`channel_key`: the asset id for its default channel):
+        the sink stays the authority on a channel's length (a re-learn may
+        change it).
+    channels : callable or None
+        The channels the sink already holds for an asset (`FrameSink.channels`),
+        asked once per asset and stream; None: none beyond those this stream
+        sends.
+    max_channels : int
+        Channels an asset may have (``asset_budget.max_channels``): a frame of
+        one more is ``TOO_MANY_CHANNELS``. One stream per asset
+        (`gearwatch.server.stream_admission`) makes the count exact.
     """
 
     def __init__(
@@ -494,11 +592,17 @@ class StreamValidator:
         hello_assets: Sequence[str],
         opened: Mapping[str, int | None],
         samples_per_rev: Callable[[str], int | None],
+        *,
+        channels: Callable[[str], Collection[str]] | None = None,
+        max_channels: int = DEFAULT_MAX_CHANNELS,
     ) -> None:
         self._hello = frozenset(hello_assets)
         self._last: dict[str, int | None] = dict(opened)
         self._samples_per_rev = samples_per_rev
         self._lengths: dict[str, int | None] = {}
+        self._known = channels
+        self._max_channels = max_channels
+        self._channels: dict[str, set[str]] = {}
 
     def advance(self, asset: str, committed: int) -> None:
         """Raise the asset's last sequence to ``committed`` (what `FrameSink.apply` returned)."""
@@ -538,15 +642,39 @@ class StreamValidator:
                 RejectReason.UNKNOWN_ASSET,
                 f"the server refuses asset {asset!r}",
             )
-        if asset not in self._lengths:
-            self._lengths[asset] = self._samples_per_rev(asset)
+        channel = frame.channel
+        key = channel_key(asset, channel) if check_channel_id(channel) is None else None
+        if key is not None and key not in self._lengths:
+            self._lengths[key] = self._samples_per_rev(key)
         result = decode_frame(
             frame,
-            expected_samples_per_rev=self._lengths[asset],
+            expected_samples_per_rev=None if key is None else self._lengths[key],
             last_sequence=self._last[asset],
             decoded=decoded,
         )
         if isinstance(result, ValidFrame):
+            crowded = self._channel_problem(asset, channel)
+            if crowded is not None:
+                return Rejection(
+                    asset, frame.sequence, RejectReason.TOO_MANY_CHANNELS, crowded, channel
+                )
             self._last[asset] = result.sequence
-            self._lengths[asset] = result.samples.shape[0]
+            self._lengths[channel_key(asset, channel)] = result.samples.shape[0]
         return result
+
+    def _channel_problem(self, asset: str, channel: str) -> str | None:
+        """Why ``channel`` may not join ``asset`` (one too many), or None; counts it if it may."""
+        known = self._channels.get(asset)
+        if known is None:
+            known = set(self._known(asset)) if self._known is not None else set()
+            self._channels[asset] = known
+        if channel in known:
+            return None
+        if len(known) >= self._max_channels:
+            return (
+                f"channel {channel!r} would be asset {asset!r}'s channel number "
+                f"{len(known) + 1}, above the {self._max_channels} the server allows "
+                "(asset_budget.max_channels)"
+            )
+        known.add(channel)
+        return None

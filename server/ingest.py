@@ -29,6 +29,15 @@ stored state in one transaction and starts from a fresh record in memory
 (learning phase, no S_d, no C_dd). An imported baseline (`Ingest.import_baseline`,
 commissioning on a known-good recording) is checked in full, then committed
 like a block before it replaces the asset's state in memory.
+
+*Channels.* An asset may stream several vibration channels
+(`gearwatch.v1.Frame.channel`): each has its own pipeline
+(`gearwatch.server.served_assets`), length check and budget, and a batch's
+frames are run per channel and committed in one transaction, every channel's
+row with the asset's highest sequence number, so exactly-once and
+commit-before-ack hold across channels. Re-learn, numbering reset, status and
+evidence act on every channel of the asset; an imported baseline (one
+pipeline's) goes to the default channel.
 """
 
 from __future__ import annotations
@@ -57,8 +66,18 @@ from gearwatch.server.detector_runner import (
     DetectorRunner,
 )
 from gearwatch.server.evidence import EvidenceStore
-from gearwatch.server.frames import Rejection, ValidFrame
-from gearwatch.server.grpc_errors import AssetNotFoundError, FailedPreconditionError
+from gearwatch.server.frames import (
+    Rejection,
+    RejectReason,
+    ValidFrame,
+    channel_key,
+    split_channel_key,
+)
+from gearwatch.server.grpc_errors import (
+    AssetNotFoundError,
+    FailedPreconditionError,
+    FramesRefusedError,
+)
 from gearwatch.server.length_guard import LengthGuard
 from gearwatch.server.metrics import ServerMetrics
 from gearwatch.server.pipeline import AssetPipeline, Scored
@@ -141,7 +160,8 @@ class Ingest:
         self._evidence = EvidenceStore()  # in memory only: gearwatch.server.evidence
         self._served = ServedAssets(config, store, metrics, host)
         refused: list[StateMismatchError] = []
-        for asset in sorted(set(config.assets) | set(store.assets())):
+        stored = [a for a in store.assets() if not ServedAssets.is_channel_key(a)]
+        for asset in sorted(set(config.assets) | set(stored)):
             if config.pipeline_for(asset) is not None:
                 try:
                     self._served.get(asset)
@@ -176,9 +196,24 @@ class Ingest:
         self._served.forget_uncommitted(asset)
 
     def samples_per_rev(self, asset: str) -> int | None:
-        """The revolution length the asset's detectors were started on, if known."""
+        """The revolution length a channel's detectors were started on, if known.
+
+        ``asset`` is the channel's key (`gearwatch.server.frames.channel_key`).
+        """
+        name, channel = split_channel_key(asset)
+        served = self._served.peek(name)
+        if served is None:
+            return None
+        unit = served.channels.get(channel) if channel else served
+        return None if unit is None else unit.samples_per_rev
+
+    def channels(self, asset: str) -> frozenset[str]:
+        """The channels ``asset`` has on this server ("" once its default one has a frame)."""
         served = self._served.peek(asset)
-        return None if served is None else served.samples_per_rev
+        if served is None:
+            return frozenset()
+        with served.lock:
+            return _channels_of(served)
 
     def apply(self, asset: str, frames: Sequence[ValidFrame]) -> int:
         """Run the frames through the asset's pipeline, commit, record metrics.
@@ -191,31 +226,110 @@ class Ingest:
             raise KeyError(f"asset {asset!r} is not served")
         started = time.monotonic()
         with served.lock:
+            by_channel: dict[str, list[ValidFrame]] = {}
+            for f in frames:
+                by_channel.setdefault(f.channel, []).append(f)
+            self._check_channel_count(served, by_channel, frames)
             # The length first: a frame of another length is not one already committed.
             pipeline_config = self._config.pipeline_for(asset)
             assert pipeline_config is not None
-            self._lengths.check(asset, served.samples_per_rev, pipeline_config, frames)
-            fresh = [
-                f
-                for f in frames
-                if served.last_sequence is None or f.sequence > served.last_sequence
+            for channel, own in by_channel.items():
+                unit = served.channels.get(channel) if channel else served
+                established = None if unit is None else unit.samples_per_rev
+                key = channel_key(asset, channel)
+                self._lengths.check(key, established, pipeline_config, own)
+            last = served.last_sequence
+            work = [
+                (self._served.channel(served, channel), fresh)
+                for channel, own in by_channel.items()
+                if (fresh := [f for f in own if last is None or f.sequence > last])
             ]
-            if not fresh:
-                return served.last_sequence if served.last_sequence is not None else -1
-            done = self._commit_batch(served, fresh)
-            self._applied(served, done, fresh)
+            if not work:
+                return last if last is not None else -1
+            top = max(fresh[-1].sequence for _, fresh in work)
+            done = self._commit_batch(served, work, top)
+            for (unit, fresh), computed in zip(work, done, strict=True):
+                self._applied(unit, computed, fresh)
+            for unit in served.every_channel():
+                unit.last_sequence = top
+            if served.channels:
+                newest = max(fresh[-1].timestamp for _, fresh in work)
+                self._metrics.board.heard(asset, newest)
         self._metrics.observe_latency(time.monotonic() - started)
-        return fresh[-1].sequence
+        return top
 
-    def _commit_batch(self, served: ServedAsset, fresh: Sequence[ValidFrame]) -> Computed:
-        """Run the detectors and commit; on failure the committed state is reloaded."""
+    def _check_channel_count(
+        self,
+        served: ServedAsset,
+        by_channel: dict[str, list[ValidFrame]],
+        frames: Sequence[ValidFrame],
+    ) -> None:
+        """Refuse the batch whole if it would give the asset more channels than its budget.
+
+        The stream's validator rejects such frames one by one when the
+        servicer gives it `channels` (`gearwatch.server.frames.StreamValidator`);
+        this is the sink's own guard, so no stream can grow an asset past its cap.
+        """
+        cap = self._config.asset_budget.max_channels
+        known = _channels_of(served)
+        new = [c for c in by_channel if c not in known]
+        if len(known) + len(new) <= cap:
+            return
+        allowed = set(new[: max(0, cap - len(known))])
+        over = sorted(c for c in new if c not in allowed)
+        message = (
+            f"channels {over} would take asset {served.name!r} above the {cap} channels the "
+            "server allows (asset_budget.max_channels)"
+        )
+        rejections = tuple(
+            Rejection(
+                f.asset,
+                f.sequence,
+                RejectReason.TOO_MANY_CHANNELS,
+                message if f.channel in over else f"refused with its batch: {message}",
+                f.channel,
+            )
+            for f in frames
+        )
+        raise FramesRefusedError(f"asset {served.name!r}: {message}", rejections)
+
+    def _commit_batch(
+        self,
+        served: ServedAsset,
+        work: Sequence[tuple[ServedAsset, Sequence[ValidFrame]]],
+        top: int,
+    ) -> list[Computed]:
+        """Run each channel's detectors and commit them all at ``top``; on failure reload them.
+
+        The asset's own row carries its position: it is written with the
+        channels' even when its default channel had no frame in the batch.
+        """
         try:
-            done = self._run_detectors(served, fresh)
-            self._commit(served.name, fresh[-1].sequence, done.state, served.pipeline.revolutions)
+            done = [self._run_detectors(unit, fresh) for unit, fresh in work]
+            records = [
+                (unit.key, top, computed.state, unit.pipeline.revolutions)
+                for (unit, _), computed in zip(work, done, strict=True)
+            ]
+            if all(unit is not served for unit, _ in work):
+                records.insert(0, (served.key, top, served.record(), served.pipeline.revolutions))
+            self._commit_rows(served.name, records)
         except Exception:
-            self._reload(served)
+            for unit in {id(u): u for u in [served, *(u for u, _ in work)]}.values():
+                self._reload(unit)
             raise
         return done
+
+    def _commit_rows(self, asset: str, records: list[tuple[str, int, AssetState, int]]) -> None:
+        """The rows of one asset's batch in one transaction (`_commit` for one row)."""
+        if len(records) == 1:
+            self._commit(*records[0])
+            return
+        try:
+            self._store.commit_rows(records)
+        except Exception as exc:
+            self._store_errors.failed(asset, exc)
+            raise
+        self._store_errors.succeeded()
 
     def _commit(self, asset: str, sequence: int, state: AssetState, revolutions: int) -> None:
         """`StateStore.commit`, its failures counted and logged once per episode."""
@@ -233,12 +347,12 @@ class Ingest:
         served.samples_per_rev = done.state.samples_per_rev
         served.last_timestamp = last.timestamp
         served.last_sequence = last.sequence
-        self._evidence.observe(served.name, served.pipeline, done.scored, fresh)
+        self._evidence.observe(served.key, served.pipeline, done.scored, fresh)
         slots, revolutions = served.pipeline.slots, served.pipeline.revolutions
-        self._metrics.board.record(served.name, done.scored, slots, revolutions, last.timestamp)
+        self._metrics.board.record(served.key, done.scored, slots, revolutions, last.timestamp)
         faults = served.pipeline.last_faults
         if faults is not None and faults.faulty:
-            self._metrics.board.sensor_faults(served.name, faults.counts())
+            self._metrics.board.sensor_faults(served.key, faults.counts())
 
     def _run_detectors(self, served: ServedAsset, fresh: Sequence[ValidFrame]) -> Computed:
         """The batch's results and record, computed in pieces on runner workers.
@@ -286,7 +400,7 @@ class Ingest:
         """
         old = served.pipeline
         if restart_only:
-            restored = self._served.load(served.name, self._store.load(served.name)).pipeline
+            restored = self._load(served).pipeline
             restored.quarantined = old.quarantined
             for before, after in zip(old.slots, restored.slots, strict=True):
                 after.errors, after.last_error = before.errors, before.last_error
@@ -304,7 +418,7 @@ class Ingest:
             hung,
             self._deadline,
         )
-        restored = self._served.load(served.name, self._store.load(served.name)).pipeline
+        restored = self._load(served).pipeline
         restored.quarantined = old.quarantined | {hung}
         for before, after in zip(old.slots, restored.slots, strict=True):
             after.errors, after.last_error = before.errors, before.last_error
@@ -313,8 +427,13 @@ class Ingest:
                 after.last_error = f"timeout: overran the batch deadline of {self._deadline:g} s"
         served.pipeline = restored
 
+    def _load(self, unit: ServedAsset) -> ServedAsset:
+        """A channel as last committed (a fresh one if it never was)."""
+        record = self._store.load(unit.key)
+        return self._served.load(unit.name, record, channel=unit.channel, lock=unit.lock)
+
     def _reload(self, served: ServedAsset) -> None:
-        fresh = self._served.load(served.name, self._store.load(served.name))
+        fresh = self._load(served)
         fresh.pipeline.quarantined = served.pipeline.quarantined
         served.pipeline = fresh.pipeline
         served.last_sequence = fresh.last_sequence
@@ -386,27 +505,34 @@ class Ingest:
         if served is None:
             return False
         with served.lock:
-            revolutions = served.pipeline.revolutions
-            pipeline_config = self._config.pipeline_for(asset)
-            assert pipeline_config is not None
-            pipeline = AssetPipeline(asset, pipeline_config, self._host)
-            pipeline.revolutions = revolutions
-            identities = identify_pipeline(pipeline, self._host.registrations())
-            self._store.forget_state(asset)  # one transaction; sequence and life count kept
-            served.pipeline = pipeline
-            served.identities = identities
-            served.samples_per_rev = None
-            served.latest = {}
-        self._metrics.board.remove_asset(asset)
-        self._metrics.board.ensure_asset(
-            asset,
-            [s.name for s in served.pipeline.slots],
-            revolutions=revolutions,
-            last_timestamp=served.last_timestamp,
-            bins=served.pipeline.bin_labels(),
-        )
-        log.warning("asset %s: re-learning on operator request", asset)
+            units = served.every_channel()
+            for unit in units[::-1]:  # the asset's own row last: channels first
+                self._relearn_channel(unit)
+        for unit in units:
+            self._metrics.board.remove_asset(unit.key)
+            self._metrics.board.ensure_asset(
+                unit.key,
+                [s.name for s in unit.pipeline.slots],
+                revolutions=unit.pipeline.revolutions,
+                last_timestamp=unit.last_timestamp,
+                bins=unit.pipeline.bin_labels(),
+            )
+        log.warning("asset %s: re-learning on operator request (%d channels)", asset, len(units))
         return True
+
+    def _relearn_channel(self, unit: ServedAsset) -> None:
+        """One channel learning anew: its stored state forgotten, a fresh pipeline in memory."""
+        revolutions = unit.pipeline.revolutions
+        pipeline_config = self._config.pipeline_for(unit.name)
+        assert pipeline_config is not None
+        pipeline = AssetPipeline(unit.key, pipeline_config, self._host)
+        pipeline.revolutions = revolutions
+        identities = identify_pipeline(pipeline, self._host.registrations())
+        self._store.forget_state(unit.key)  # one transaction; sequence and life count kept
+        unit.pipeline = pipeline
+        unit.identities = identities
+        unit.samples_per_rev = None
+        unit.latest = {}
 
     def reset_numbering(self, asset: str) -> bool:
         """Forget the asset's committed position, so its next frame is accepted as its first.
@@ -427,8 +553,9 @@ class Ingest:
             return False
         with served.lock:
             before = served.last_sequence
-            self._store.forget_sequence(asset)  # one transaction; memory only after it
-            served.last_sequence = None
+            for unit in served.every_channel()[::-1]:  # the asset's own row (its position) last
+                self._store.forget_sequence(unit.key)  # one transaction; memory only after it
+                unit.last_sequence = None
         log.warning(
             "asset %s: sequence numbering reset on operator request (was at %s): its next "
             "frame is its first position",
@@ -545,9 +672,10 @@ class Ingest:
 
     def evidence(self, asset: str) -> list[bytes] | None:
         """The asset's kept evidence (`gearwatch.server.evidence`); None if it is not served."""
-        if self._served.peek(asset) is None:
+        served = self._served.peek(asset)
+        if served is None:
             return None
-        return self._evidence.records(asset)
+        return [r for unit in served.every_channel() for r in self._evidence.records(unit.key)]
 
     def status(self) -> list[AssetStatusData]:
         """A snapshot of every served asset, sorted by id."""
@@ -560,10 +688,12 @@ class Ingest:
                         name=s.name,
                         phase=s.detector.phase.value,
                         learning_progress=s.learning_progress,
-                        threshold=_or_nan(_get(a.latest.get(s.name), "threshold")),
-                        cdd=int(_get(a.latest.get(s.name), "cdd") or 0),
+                        threshold=_or_nan(_get(unit.latest.get(s.name), "threshold")),
+                        cdd=int(_get(unit.latest.get(s.name), "cdd") or 0),
+                        channel=unit.channel,
                     )
-                    for s in a.pipeline.slots
+                    for unit in a.every_channel()
+                    for s in unit.pipeline.slots
                 )
                 rows.append(
                     AssetStatusData(a.name, a.last_sequence, a.pipeline.revolutions, detectors)
@@ -573,6 +703,12 @@ class Ingest:
 
 _WAIT_RETRIES = 2
 """Times a batch may wait a whole deadline for a worker before its stream fails."""
+
+
+def _channels_of(served: ServedAsset) -> frozenset[str]:
+    """The channels of a served asset whose lock the caller holds ("" once the default has one)."""
+    default = {""} if served.samples_per_rev is not None else set()
+    return frozenset(default | set(served.channels))
 
 
 def _get(latest: LatestResult | None, name: str) -> float | None:

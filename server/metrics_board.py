@@ -13,6 +13,7 @@ import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 
+from gearwatch.server.frames import CHANNEL_SEPARATOR
 from gearwatch.server.metrics_families import AssetFamilies, asset_headers
 from gearwatch.server.metrics_text import FamilyLines, compose, family_lines
 from gearwatch.server.metrics_values import (
@@ -135,6 +136,22 @@ class ResultsBoard:
                 take_bins(entry.detectors.setdefault(report.name, DetectorValues()), report)
         self._render(asset)  # here, once per change, so a scrape only joins lines
 
+    def heard(self, asset: str, last_timestamp: float) -> None:
+        """A channel's block of ``asset`` ended at ``last_timestamp``: the asset's own last time.
+
+        ``gearwatch_last_revolution_timestamp_seconds`` (what the agent-silent
+        alert watches) is the asset's, whichever channel sent last.
+        """
+        with self._lock:
+            entry = self._assets.setdefault(asset, AssetValues())
+            if entry.last_timestamp is not None and entry.last_timestamp >= last_timestamp:
+                return
+            entry.version += 1
+            entry.served = True
+            entry.hidden = False
+            entry.last_timestamp = last_timestamp
+        self._render(asset)
+
     def restore(
         self,
         asset: str,
@@ -236,7 +253,11 @@ class ResultsBoard:
     def server_values(self) -> ServerValues:
         """The server-wide values: assets shown, agents connected, refusals by reason."""
         with self._lock:
-            served = sum(1 for e in self._assets.values() if e.served and not e.hidden)
+            served = sum(
+                1
+                for key, e in self._assets.items()
+                if e.served and not e.hidden and CHANNEL_SEPARATOR not in key
+            )
             return ServerValues(served, self._agents, dict(self._refused))
 
     def _snapshot(self) -> tuple[dict[str, AssetValues], ServerValues]:

@@ -15,7 +15,7 @@ import math
 
 from prometheus_client.metrics_core import CounterMetricFamily, GaugeMetricFamily, Metric
 
-from gearwatch.server.frames import RejectReason
+from gearwatch.server.frames import RejectReason, split_channel_key
 from gearwatch.server.gaps import GAP_REASONS
 from gearwatch.server.metrics_text import headers
 from gearwatch.server.metrics_values import AssetValues, DetectorValues
@@ -26,6 +26,12 @@ __all__ = ["REJECT_REASONS", "AssetFamilies", "asset_headers"]
 
 REJECT_REASONS = tuple(reason.value for reason in RejectReason)
 """Every ``reason`` of ``gearwatch_frames_rejected_total``."""
+
+
+def _add(family: Metric, labels: dict[str, str], value: float) -> None:
+    """One sample of ``family`` with these labels (a channel's carry one more than the family's)."""
+    name = f"{family.name}_total" if family.type == "counter" else family.name
+    family.add_sample(name, labels, value)
 
 
 @functools.cache
@@ -122,8 +128,20 @@ class AssetFamilies:
         )
 
     def add_asset(self, asset: str, values: AssetValues) -> None:
-        """Add one asset's samples; a served one has every known label set, at 0 if need be."""
+        """Add one asset's samples; a served one has every known label set, at 0 if need be.
+
+        ``asset`` is a board key: an asset id, or ``ASSET#CHANNEL`` for a
+        non-default channel (`gearwatch.server.frames.channel_key`), whose
+        per-detector, revolution and sensor-fault series carry
+        ``channel="CHANNEL"``; the asset-level series (connection, last
+        revolution time, rejected and dropped frames) are the asset's own.
+        """
         if values.hidden:
+            return
+        name, channel = split_channel_key(asset)
+        if channel:
+            if values.served:
+                self._add_channel({"asset": name, "channel": channel}, values)
             return
         rejected, dropped = values.rejected, values.dropped
         if values.served:  # every reason from the start, so rate() and alerts see the first
@@ -136,34 +154,38 @@ class AssetFamilies:
         if not values.served:
             return
         self.connected.add_metric([asset], 1 if values.connected else 0)
-        self.revolutions.add_metric([asset], values.revolutions)
         if values.last_timestamp is not None:
             self.last_timestamp.add_metric([asset], values.last_timestamp)
+        self._add_channel({"asset": asset}, values)
+
+    def _add_channel(self, labels: dict[str, str], values: AssetValues) -> None:
+        """One channel's revolutions, detectors and sensor faults under ``labels``."""
+        _add(self.revolutions, labels, values.revolutions)
         for detector, d in values.detectors.items():
-            self._add_detector([asset, detector], d)
+            self._add_detector({**labels, "detector": detector}, d)
         for kind in SensorFault:  # every kind from the start, so rate() sees the first one
             count = values.sensor_faults.get(kind.value, 0)
-            self.sensor_faults.add_metric([asset, kind.value], count)
+            _add(self.sensor_faults, {**labels, "kind": kind.value}, count)
 
-    def _add_detector(self, labels: list[str], d: DetectorValues) -> None:
-        self.cdd.add_metric(labels, d.cdd)
-        self.learning.add_metric(labels, d.learning_progress)
-        self.flagged.add_metric(labels, d.flagged)
-        self.errors.add_metric(labels, d.errors)
+    def _add_detector(self, labels: dict[str, str], d: DetectorValues) -> None:
+        _add(self.cdd, labels, d.cdd)
+        _add(self.learning, labels, d.learning_progress)
+        _add(self.flagged, labels, d.flagged)
+        _add(self.errors, labels, d.errors)
         if not math.isnan(d.score):
-            self.score.add_metric(labels, d.score)
+            _add(self.score, labels, d.score)
         if not math.isnan(d.threshold):
-            self.threshold.add_metric(labels, d.threshold)
+            _add(self.threshold, labels, d.threshold)
         if not math.isnan(d.severity):
-            self.severity.add_metric(labels, d.severity)
+            _add(self.severity, labels, d.severity)
         if d.residual_variance is not None and not math.isnan(d.residual_variance):
-            self.residual_variance.add_metric(labels, d.residual_variance)
+            _add(self.residual_variance, labels, d.residual_variance)
         for label, b in (d.bins or {}).items():
-            binned = [*labels, label]
-            self.bin_active.add_metric(binned, 1 if label == d.active_bin else 0)
-            self.bin_revolutions.add_metric(binned, b.revolutions)
+            binned = {**labels, "bin": label}
+            _add(self.bin_active, binned, 1 if label == d.active_bin else 0)
+            _add(self.bin_revolutions, binned, b.revolutions)
             if label != UNKNOWN_BIN:
-                self.bin_learning.add_metric(binned, b.learning_progress)
+                _add(self.bin_learning, binned, b.learning_progress)
 
     def all(self) -> list[Metric]:
         """Every family, in exposition order."""

@@ -1,9 +1,18 @@
-"""The assets a server serves: each one's pipeline, position and lock, loaded on first use.
+"""The assets a server serves: each one's pipelines, position and lock, loaded on first use.
 
 `gearwatch.server.ingest` applies frames to a `ServedAsset`; this module
 builds one from its stored record (checking that the baseline fits the
 configured detectors, `StateMismatchError` otherwise), keeps it for the
 server's life, and gives the metrics its series when it is first loaded.
+
+*Channels.* An asset of several vibration channels (`gearwatch.v1.Frame.channel`)
+has one `ServedAsset` per channel: the default channel's is the asset's own
+(its store row and metric series keyed by the asset id, as before channels
+existed) and holds the others in `ServedAsset.channels`, keyed
+``ASSET#CHANNEL`` (`gearwatch.server.frames.channel_key`). They share the
+asset's lock and position; each has its own pipeline, length and latest
+results. A channel is created on its first valid frame and restored from its
+row with the asset.
 """
 
 from __future__ import annotations
@@ -15,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 
 from gearwatch.plugins.detector import Phase
 from gearwatch.server.config import ServerConfig
+from gearwatch.server.frames import CHANNEL_SEPARATOR, channel_key, split_channel_key
 from gearwatch.server.metrics import ServerMetrics
 from gearwatch.server.pipeline import AssetPipeline
 from gearwatch.server.plugin_host import PluginHost
@@ -47,6 +57,19 @@ class ServedAsset:
     lock: threading.Lock
     latest: dict[str, LatestResult] = field(default_factory=dict)
     """Each monitoring detector's last cdd, score, threshold and residual variance (stored too)."""
+    channel: str = ""
+    """The vibration channel of this pipeline ("" for the asset's default one)."""
+    channels: dict[str, ServedAsset] = field(default_factory=dict)
+    """The asset's other channels by channel id (on the default channel's only)."""
+
+    @property
+    def key(self) -> str:
+        """The store row and metrics key: the asset id, or ``ASSET#CHANNEL``."""
+        return channel_key(self.name, self.channel)
+
+    def every_channel(self) -> list[ServedAsset]:
+        """The default channel and then the others, by channel id."""
+        return [self, *(self.channels[c] for c in sorted(self.channels))]
 
     def record(self) -> AssetState:
         """The record to commit for the asset as it is now."""
@@ -77,6 +100,17 @@ class ServedAssets:
         self._host = host
         self._assets: dict[str, ServedAsset] = {}
         self._lock = threading.Lock()
+        self._stored_channels: dict[str, list[str]] = {}
+        """The channels of each asset with a row in the store when the server started."""
+        for key in store.assets():
+            asset, channel = split_channel_key(key)
+            if channel:
+                self._stored_channels.setdefault(asset, []).append(channel)
+
+    @staticmethod
+    def is_channel_key(key: str) -> bool:
+        """Whether a store key is a non-default channel's (``ASSET#CHANNEL``), not an asset."""
+        return CHANNEL_SEPARATOR in key
 
     def peek(self, name: str) -> ServedAsset | None:
         """The asset ``name`` if it is loaded; never loads it."""
@@ -118,22 +152,57 @@ class ServedAssets:
             if pipeline_config is None:
                 return None
             asset = self.load(name, self._store.load(name))
+            for channel in sorted(self._stored_channels.get(name, ())):
+                key = channel_key(name, channel)
+                unit = self.load(name, self._store.load(key), channel=channel, lock=asset.lock)
+                asset.channels[channel] = unit
             self._assets[name] = asset
-        self._metrics.board.ensure_asset(
-            name,
-            [s.name for s in asset.pipeline.slots],
-            revolutions=asset.pipeline.revolutions,
-            last_timestamp=asset.last_timestamp,
-        )
-        latest = {name: asdict(value) for name, value in asset.latest.items()}
-        self._metrics.board.restore(name, latest, asset.pipeline.slots)
+        for unit in asset.every_channel():
+            self._show(unit)
         return asset
 
-    def load(self, name: str, record: AssetRecord | None) -> ServedAsset:
-        """The asset ``name`` from its stored record; `StateMismatchError` if it does not fit."""
+    def channel(self, asset: ServedAsset, channel: str) -> ServedAsset:
+        """The pipeline of ``asset``'s ``channel``, created fresh on its first frame.
+
+        Called under the asset's lock (`gearwatch.server.ingest`).
+        """
+        if not channel:
+            return asset
+        unit = asset.channels.get(channel)
+        if unit is None:
+            unit = self.load(asset.name, None, channel=channel, lock=asset.lock)
+            unit.last_sequence = asset.last_sequence
+            asset.channels[channel] = unit
+            self._show(unit)
+            log.info("asset %s: new channel %s", asset.name, channel)
+        return unit
+
+    def _show(self, unit: ServedAsset) -> None:
+        """Put the channel's series on the metrics board with its restored values."""
+        self._metrics.board.ensure_asset(
+            unit.key,
+            [s.name for s in unit.pipeline.slots],
+            revolutions=unit.pipeline.revolutions,
+            last_timestamp=unit.last_timestamp,
+        )
+        latest = {name: asdict(value) for name, value in unit.latest.items()}
+        self._metrics.board.restore(unit.key, latest, unit.pipeline.slots)
+
+    def load(
+        self,
+        name: str,
+        record: AssetRecord | None,
+        *,
+        channel: str = "",
+        lock: threading.Lock | None = None,
+    ) -> ServedAsset:
+        """A channel of asset ``name`` from its stored record; `StateMismatchError` if it misfits.
+
+        ``lock`` is the asset's (a non-default channel shares it); None makes one.
+        """
         pipeline_config = self._config.pipeline_for(name)
         assert pipeline_config is not None
-        pipeline = AssetPipeline(name, pipeline_config, self._host)
+        pipeline = AssetPipeline(channel_key(name, channel), pipeline_config, self._host)
         identities = identify_pipeline(pipeline, self._host.registrations())
         state = None if record is None else record.state
         if record is not None:
@@ -146,7 +215,7 @@ class ServedAssets:
             pipeline.restore_state(state.pipeline_state())
             log.info(
                 "asset %s: restored (%s, %d revolutions)",
-                name,
+                pipeline.asset,
                 pipeline.phase.value,
                 pipeline.revolutions,
             )
@@ -158,10 +227,11 @@ class ServedAssets:
             last_sequence=None if record is None else record.last_sequence,
             samples_per_rev=None if state is None else state.samples_per_rev,
             last_timestamp=None if state is None else state.last_timestamp,
-            lock=threading.Lock(),
+            lock=threading.Lock() if lock is None else lock,
             latest={}
             if state is None
             else {k: v for k, v in state.latest().items() if k in restored},
+            channel=channel,
         )
 
     def _warn_on_plugin_versions(

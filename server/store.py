@@ -177,7 +177,7 @@ class SqliteStateStore:
     ) -> None:
         self.path = Path(path)
         self._lock = threading.Lock()
-        self._group: GroupCommitter[StoreRow] = GroupCommitter(
+        self._group: GroupCommitter[tuple[StoreRow, ...]] = GroupCommitter(
             self._write_group, weight=self._weight, max_weight=group_bytes
         )
         self._written_bytes = 0
@@ -305,18 +305,29 @@ class SqliteStateStore:
             for one asset), or the write fails. The previous record is then
             unchanged.
         """
-        self._group.submit(make_row(asset, last_sequence, state, revolutions))
+        self._group.submit((make_row(asset, last_sequence, state, revolutions),))
 
-    def _weight(self, row: StoreRow) -> int:
-        """Bytes ``row`` will write (its parts on disk are read without the lock: an estimate)."""
-        return row.weight(self._stored_parts.get(row.asset))
+    def commit_rows(self, records: Sequence[tuple[str, int, AssetState, int]]) -> None:
+        """Commit ``(key, last_sequence, state, revolutions)`` records, all or none, durably.
 
-    def _write_group(self, rows: Sequence[StoreRow]) -> list[BaseException | None]:
-        """One transaction for ``rows`` (a group commit); each row's own error, if any.
+        The rows of one asset's channels (`gearwatch.server.frames.channel_key`):
+        they join a group commit like `commit`'s one row, written in one
+        savepoint of its transaction, so a crash or a refused row leaves
+        every one of them as it was. The checks are those of `commit`.
+        """
+        self._group.submit(tuple(make_row(*record) for record in records))
 
-        A row whose sequence number is below the stored one is not written
-        (its caller gets `StoreError`), the others are; an SQLite error
-        rolls the whole group back and fails every row.
+    def _weight(self, rows: tuple[StoreRow, ...]) -> int:
+        """Bytes ``rows`` will write (parts on disk read without the lock: an estimate)."""
+        return sum(row.weight(self._stored_parts.get(row.asset)) for row in rows)
+
+    def _write_group(self, bundles: Sequence[tuple[StoreRow, ...]]) -> list[BaseException | None]:
+        """One transaction for ``bundles`` (a group commit); each bundle's own error, if any.
+
+        A bundle with a row whose sequence number is below the stored one is
+        not written (its caller gets `StoreError`: its savepoint is rolled
+        back), the others are; an SQLite error rolls the whole group back and
+        fails every bundle.
         """
         errors: list[BaseException | None] = []
         with self._lock:
@@ -325,7 +336,7 @@ class SqliteStateStore:
             try:
                 conn.execute("BEGIN IMMEDIATE")
                 try:
-                    errors = [self._upsert(conn, row) for row in rows]
+                    errors = [self._upsert_bundle(conn, rows) for rows in bundles]
                     conn.execute("COMMIT")
                 except BaseException:
                     rollback(conn)
@@ -334,8 +345,30 @@ class SqliteStateStore:
                 self._written_bytes = written
                 self._stored_parts.clear()  # the rollback may have undone what was known
                 raise write_error(self.path, exc) from exc
-            self._remember_written(r for r, e in zip(rows, errors, strict=True) if e is None)
+            self._remember_written(
+                r for rows, e in zip(bundles, errors, strict=True) if e is None for r in rows
+            )
         return errors
+
+    def _upsert_bundle(
+        self, conn: sqlite3.Connection, rows: tuple[StoreRow, ...]
+    ) -> StoreError | None:
+        """Write ``rows`` in one savepoint of the open transaction: all, or none (the error)."""
+        if len(rows) == 1:
+            return self._upsert(conn, rows[0])
+        written = self._written_bytes
+        conn.execute("SAVEPOINT bundle")
+        for row in rows:
+            error = self._upsert(conn, row)
+            if error is not None:
+                conn.execute("ROLLBACK TO bundle")
+                conn.execute("RELEASE bundle")
+                self._written_bytes = written
+                for other in rows:  # what is on disk of them is known no more
+                    self._stored_parts.pop(other.asset, None)
+                return error
+        conn.execute("RELEASE bundle")
+        return None
 
     def _remember_written(self, rows: Iterable[StoreRow]) -> None:
         """After a commit: the parts on disk are those of the rows just written (under lock)."""

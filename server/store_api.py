@@ -6,6 +6,7 @@ database can implement the same small interface.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -83,6 +84,15 @@ class StateStore(Protocol):
         """Store state and sequence number in one transaction, durably, before returning.
 
         Raises `StoreError` (and keeps the previous record) if it cannot.
+        """
+        ...
+
+    def commit_rows(self, records: Sequence[tuple[str, int, AssetState, int]]) -> None:
+        """Store ``(key, last_sequence, state, revolutions)`` records in one transaction.
+
+        All or none, durably, before returning: the rows of one asset's
+        channels. Raises `StoreError` (and keeps every previous record) if it
+        cannot.
         """
         ...
 

@@ -200,6 +200,8 @@ class Case:
     label_asset: str
     build: Callable[[int], ingest_pb2.Frame]
     """Builds the bad frame given the next free sequence number."""
+    spends_number: bool = False
+    """The sink refuses it whole after the validator passed it (its number is then used up)."""
 
 
 def _odd_bytes(seq: int) -> ingest_pb2.Frame:
@@ -222,7 +224,19 @@ CASES = {
     "future": Case(RejectReason.BAD_TIMESTAMP, "gb", lambda s: frame(s, stamp=2**62)),
     "zero_speed": Case(RejectReason.BAD_SPEED, "gb", lambda s: frame(s, speed=0.0)),
     "huge_sequence": Case(RejectReason.SEQUENCE_OUT_OF_RANGE, "gb", lambda s: frame(2**63)),
+    "bad_channel": Case(RejectReason.BAD_CHANNEL, "gb", lambda s: _on_channel(s, "-x")),
+    "long_channel": Case(RejectReason.BAD_CHANNEL, "gb", lambda s: _on_channel(s, "c" * 33)),
+    # The server below allows one channel (asset_budget.max_channels: 1): the default one.
+    "extra_channel": Case(
+        RejectReason.TOO_MANY_CHANNELS, "gb", lambda s: _on_channel(s, "b"), spends_number=True
+    ),
 }
+
+
+def _on_channel(seq: int, channel: str) -> ingest_pb2.Frame:
+    f = frame(seq)
+    f.channel = channel
+    return f
 
 
 def test_the_cases_cover_every_reason() -> None:
@@ -249,6 +263,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
     config_file = root / "server.yaml"
     config_file.write_text(
         "unknown_assets: refuse\nassets: {gb: {learn_revolutions: 4}}\n"
+        "asset_budget: {max_channels: 1}\n"
         "grpc: {listen: '127.0.0.1:0'}\nmetrics: {listen: '127.0.0.1:0'}\n"
         f"state: {{path: '{root / 'state.sqlite'}'}}\n"
     )
@@ -288,6 +303,7 @@ def test_each_bad_frame_is_rejected_counted_and_changes_nothing(served: Served, 
         )
         assert after.pipeline_state == before.pipeline_state
         assert served.rejected(spec.label_asset, spec.reason) == counted + 1
+        served.next_sequence += int(spec.spends_number)
         good = stream.batch(frame(served.next_sequence))  # the stream goes on
         assert not good.rejections
         assert [(p.asset, p.committed_sequence) for p in good.committed] == [

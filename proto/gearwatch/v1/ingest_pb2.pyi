@@ -63,7 +63,7 @@ class Gap(_message.Message):
     def __init__(self, asset: _Optional[str] = ..., first_sequence: _Optional[int] = ..., last_sequence: _Optional[int] = ..., reason: _Optional[_Union[Gap.Reason, str]] = ...) -> None: ...
 
 class Frame(_message.Message):
-    __slots__ = ("asset", "sequence", "samples_per_rev", "timestamp_unix_nano", "speed_rpm", "samples", "load")
+    __slots__ = ("asset", "sequence", "samples_per_rev", "timestamp_unix_nano", "speed_rpm", "samples", "load", "channel")
     ASSET_FIELD_NUMBER: _ClassVar[int]
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     SAMPLES_PER_REV_FIELD_NUMBER: _ClassVar[int]
@@ -71,6 +71,7 @@ class Frame(_message.Message):
     SPEED_RPM_FIELD_NUMBER: _ClassVar[int]
     SAMPLES_FIELD_NUMBER: _ClassVar[int]
     LOAD_FIELD_NUMBER: _ClassVar[int]
+    CHANNEL_FIELD_NUMBER: _ClassVar[int]
     asset: str
     sequence: int
     samples_per_rev: int
@@ -78,7 +79,8 @@ class Frame(_message.Message):
     speed_rpm: float
     samples: bytes
     load: float
-    def __init__(self, asset: _Optional[str] = ..., sequence: _Optional[int] = ..., samples_per_rev: _Optional[int] = ..., timestamp_unix_nano: _Optional[int] = ..., speed_rpm: _Optional[float] = ..., samples: _Optional[bytes] = ..., load: _Optional[float] = ...) -> None: ...
+    channel: str
+    def __init__(self, asset: _Optional[str] = ..., sequence: _Optional[int] = ..., samples_per_rev: _Optional[int] = ..., timestamp_unix_nano: _Optional[int] = ..., speed_rpm: _Optional[float] = ..., samples: _Optional[bytes] = ..., load: _Optional[float] = ..., channel: _Optional[str] = ...) -> None: ...
 
 class ServerMessage(_message.Message):
     __slots__ = ("welcome", "ack")
@@ -119,7 +121,7 @@ class Ack(_message.Message):
     def __init__(self, committed: _Optional[_Iterable[_Union[AssetPosition, _Mapping]]] = ..., rejections: _Optional[_Iterable[_Union[Rejection, _Mapping]]] = ...) -> None: ...
 
 class Rejection(_message.Message):
-    __slots__ = ("asset", "sequence", "reason", "message")
+    __slots__ = ("asset", "sequence", "reason", "message", "channel")
     class Reason(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         REASON_UNSPECIFIED: _ClassVar[Rejection.Reason]
@@ -132,6 +134,8 @@ class Rejection(_message.Message):
         BAD_TIMESTAMP: _ClassVar[Rejection.Reason]
         BAD_SPEED: _ClassVar[Rejection.Reason]
         SEQUENCE_OUT_OF_RANGE: _ClassVar[Rejection.Reason]
+        BAD_CHANNEL: _ClassVar[Rejection.Reason]
+        TOO_MANY_CHANNELS: _ClassVar[Rejection.Reason]
     REASON_UNSPECIFIED: Rejection.Reason
     WRONG_LENGTH: Rejection.Reason
     NON_FINITE: Rejection.Reason
@@ -142,15 +146,19 @@ class Rejection(_message.Message):
     BAD_TIMESTAMP: Rejection.Reason
     BAD_SPEED: Rejection.Reason
     SEQUENCE_OUT_OF_RANGE: Rejection.Reason
+    BAD_CHANNEL: Rejection.Reason
+    TOO_MANY_CHANNELS: Rejection.Reason
     ASSET_FIELD_NUMBER: _ClassVar[int]
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
     MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    CHANNEL_FIELD_NUMBER: _ClassVar[int]
     asset: str
     sequence: int
     reason: Rejection.Reason
     message: str
-    def __init__(self, asset: _Optional[str] = ..., sequence: _Optional[int] = ..., reason: _Optional[_Union[Rejection.Reason, str]] = ..., message: _Optional[str] = ...) -> None: ...
+    channel: str
+    def __init__(self, asset: _Optional[str] = ..., sequence: _Optional[int] = ..., reason: _Optional[_Union[Rejection.Reason, str]] = ..., message: _Optional[str] = ..., channel: _Optional[str] = ...) -> None: ...
 
 class RelearnRequest(_message.Message):
     __slots__ = ("asset",)
@@ -213,18 +221,20 @@ class AssetStatus(_message.Message):
     def __init__(self, asset: _Optional[str] = ..., has_committed: _Optional[bool] = ..., committed_sequence: _Optional[int] = ..., revolutions: _Optional[int] = ..., detectors: _Optional[_Iterable[_Union[DetectorStatus, _Mapping]]] = ...) -> None: ...
 
 class DetectorStatus(_message.Message):
-    __slots__ = ("name", "phase", "learning_progress", "threshold", "cdd")
+    __slots__ = ("name", "phase", "learning_progress", "threshold", "cdd", "channel")
     NAME_FIELD_NUMBER: _ClassVar[int]
     PHASE_FIELD_NUMBER: _ClassVar[int]
     LEARNING_PROGRESS_FIELD_NUMBER: _ClassVar[int]
     THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     CDD_FIELD_NUMBER: _ClassVar[int]
+    CHANNEL_FIELD_NUMBER: _ClassVar[int]
     name: str
     phase: str
     learning_progress: float
     threshold: float
     cdd: int
-    def __init__(self, name: _Optional[str] = ..., phase: _Optional[str] = ..., learning_progress: _Optional[float] = ..., threshold: _Optional[float] = ..., cdd: _Optional[int] = ...) -> None: ...
+    channel: str
+    def __init__(self, name: _Optional[str] = ..., phase: _Optional[str] = ..., learning_progress: _Optional[float] = ..., threshold: _Optional[float] = ..., cdd: _Optional[int] = ..., channel: _Optional[str] = ...) -> None: ...
 
 class UndoRelearnRequest(_message.Message):
     __slots__ = ("asset",)
