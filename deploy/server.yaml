@@ -20,8 +20,9 @@ state:
   path: /var/lib/gearwatch/state.sqlite
 
 # Only the assets listed below are served; frames from any other asset id are
-# rejected (reason unknown_asset), so a mistyped agent config shows up as
-# GearwatchFramesRejected instead of as a new, unwatched asset.
+# refused at its Hello, so a mistyped agent config shows up as
+# GearwatchStreamsRefused (gearwatch_streams_refused_total{reason="unknown_asset"})
+# instead of as a new, unwatched asset.
 unknown_assets: refuse
 
 # The detectors every asset runs and its healthy learning period
@@ -34,6 +35,9 @@ default_pipeline:
     # - {name: optimal_filter, plugin: optimal_filter, params: {fm: 1.21}}
     - kurtosis
     - cepstrum
+    # the fused TSA gear indicators (README, "Gear diagnostics"); the shipped
+    # GearToothFault pages on it as on the optimal filter
+    - gear_health
 
 # One entry per gearbox, named like its agent (gearwatch-agent@ASSET). An empty
 # entry runs default_pipeline; keys given override it for that asset.
