@@ -174,9 +174,11 @@ def _refuse_without_terminal(command: str, args: argparse.Namespace) -> int | No
     """Exit 2 unless ``--yes`` or stdin is a terminal (a script must never hang on a prompt)."""
     if args.yes or sys.stdin.isatty():
         return None
+    state = getattr(args, "state", None)
+    where = f"--state {state}" if state is not None else f"--server {args.server}"
     print(
         f"gearwatch {command}: refusing to change asset {args.asset!r} without confirmation: "
-        "stdin is not a terminal. Check `gearwatch status` and pass --yes to confirm",
+        f"stdin is not a terminal. Check `gearwatch status {where}` and pass --yes to confirm",
         file=sys.stderr,
     )
     return 2

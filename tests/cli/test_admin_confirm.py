@@ -153,6 +153,9 @@ def test_without_a_terminal_or_yes_the_command_refuses_and_changes_nothing(
     )
     assert done.returncode == 2, done.stderr
     assert "not a terminal" in done.stderr and "--yes" in done.stderr
+    # the status command it proposes reaches the same server (or state file)
+    where = "--state" if "--state" in command else f"--server {served.target}"
+    assert f"`gearwatch status {where}" in done.stderr
     assert served.handler.calls == []
     assert served.audit.records("healthy") == []
 
