@@ -21,13 +21,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import signal
 import socket
 import sys
 import threading
 import time
 import urllib.request
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 from prometheus_client.parser import text_string_to_metric_families
@@ -240,6 +242,7 @@ def run_demo(
         t.start()
     deadline = math.inf if duration is None else time.monotonic() + duration
     live = bool(getattr(out, "isatty", lambda: False)())
+    restore = _stop_on_sigterm()
     try:
         while (left := deadline - time.monotonic()) > 0:
             time.sleep(min(1.0, left))
@@ -248,6 +251,7 @@ def run_demo(
     except KeyboardInterrupt:
         pass
     finally:
+        restore()
         try:
             _finish(url, out, live)
         finally:
@@ -259,6 +263,26 @@ def run_demo(
     for failure in failures:
         print(f"gearwatch demo: agent failed: {failure}", file=sys.stderr)
     return 1 if failures else 0
+
+
+def _stop_on_sigterm() -> Callable[[], None]:
+    """Let SIGTERM (``kill``, a service manager) end the demo as Ctrl-C does: with its summary.
+
+    Returns what puts the previous handler back. Off the main thread (the
+    demo run from a test's thread) signals cannot be handled: nothing changes.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def interrupt(signum: int, frame: FrameType | None) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+
+    def restore() -> None:
+        signal.signal(signal.SIGTERM, previous)
+
+    return restore
 
 
 def _redraw(url: str, out: Any) -> None:

@@ -123,3 +123,26 @@ def test_the_summary_counts_flagged_revolutions_of_the_healthy_gearboxes() -> No
         "flagged: optimal_filter 7, gear_health 0"
     )
     assert lines[0].endswith("flagged: optimal_filter -, gear_health -")  # unknown, not 0
+
+
+def test_sigterm_ends_it_with_its_summary_as_ctrl_c_does() -> None:
+    """A demo under a service manager or ``kill`` still says what it saw."""
+    process = subprocess.Popen(
+        [*DEMO, "--grpc-listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert process.stdout is not None
+        started = process.stdout.readline()  # the addresses: the server is up
+        assert "gRPC at" in started, started
+        time.sleep(2.0)  # a couple of simulated days
+        process.terminate()
+        out, err = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 0, err
+    summary = out.splitlines()[out.splitlines().index("summary:") + 1 :]
+    assert [line.split()[0] for line in summary] == [a.asset for a in ASSETS]
