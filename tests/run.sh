@@ -9,15 +9,17 @@ log() { printf '\n== %s\n' "$*"; }
 log "install gearwatch with its development extras"
 python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
 
-# Real Prometheus, Alertmanager and promtool for the rule and integration tests.
-if ! command -v promtool >/dev/null || ! command -v prometheus-alertmanager >/dev/null; then
+# Real Prometheus, Alertmanager and promtool for the rule and integration tests, and
+# PostgreSQL for the shared state store's tests (a throwaway cluster per run).
+if ! command -v promtool >/dev/null || ! command -v prometheus-alertmanager >/dev/null \
+  || ! compgen -G '/usr/lib/postgresql/*/bin/initdb' >/dev/null; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-    log "install Debian's prometheus and prometheus-alertmanager"
+    log "install Debian's prometheus, prometheus-alertmanager and postgresql"
     apt-get update -qq
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
-      prometheus prometheus-alertmanager >/dev/null
+      prometheus prometheus-alertmanager postgresql >/dev/null
   else
-    echo "promtool/prometheus-alertmanager missing and not root: their tests will skip" >&2
+    echo "promtool/prometheus-alertmanager/postgresql missing and not root: their tests will skip" >&2
   fi
 fi
 
