@@ -8,14 +8,36 @@ it (without an index channel nothing re-aligns the count). An extra pulse (a
 spike on the encoder line) does the same with the opposite sign.
 
 So the tracker estimates, per revolution, the lag (in samples, with a
-sub-sample part) that best aligns the revolution with a *template*: the
-synchronous average of the healthy learning revolutions. A revolution whose
-lag, rounded to a whole sample, differs from the previous revolution's is
-flagged. The lag that follows a slip stays at its new value, so one slip
-flags one revolution: the slip revolution itself when the pulse was missed in
-its first half (most of its samples are shifted), otherwise the next one.
+sub-sample part) that best aligns the revolution with a *template*, and
+decides a slip on persistence: when the median of the last three lags (this
+revolution's and the two before, relative to the current whole-sample
+offset) is more than half a sample away, the offset steps by the rounded
+median and this revolution is flagged. A slip is a step that every later
+revolution keeps, so two of three revolutions keep it at once; a fault's
+scatter is independent from one revolution to the next, and one wild lag
+does not move a median. The price is a stated delay: a missed pulse in the
+first half of revolution ``s`` (its lag is already past half a sample) is
+flagged at ``s + 1``, one in its second half at ``s + 2``. One slip still
+flags exactly one revolution.
 
-The estimate is the maximum of the noise-weighted cross-correlation (the
+The template starts as the synchronous average of the healthy learning
+revolutions and then follows the gearbox (`slip_reference`): every 16
+revolutions it moves a quarter of the way towards the mean and covariance of
+the revolutions just seen, aligned by the slips found. A growing tooth fault
+changes the lines' amplitudes and the template follows; a slip changes only
+their phase, by a whole sample, and is not learned (revolutions more than
+half a sample from the offset are left out). The sub-sample lag is refined by
+least squares with the full covariance of the lines, which sees past the
+fault's impact (one pulse a revolution that wanders in size and angle adds
+the same two patterns to every line). Measured on the simulated spall
+(`gearwatch.agent.simulator`, days 1 to 300, 100 revolutions a day, seeds 0
+to 9): against the fixed healthy template the lag drifted by 0.5 samples and
+scattered by 0.3 by day 200 and the old rule (whole-sample lag differing from
+the previous) flagged from day ~70, hundreds of flags a life; now the lag
+stays within 0.35 samples of the offset, the three-revolution median within
+0.25, and no revolution is flagged.
+
+The whole-sample estimate is the maximum of the noise-weighted cross-correlation (the
 maximum-likelihood delay estimator for a known template in coloured Gaussian
 noise): bin ``k`` of the spectrum is weighted by ``T_k / N_k``, the template
 over the noise power of that bin, both learned on the healthy revolutions.
@@ -38,13 +60,19 @@ told from noise and the check turns itself off for the asset, saying so in
 the log; `EncoderSlipTracker.enabled` reports it.
 
 What it cannot see: slips during the learning period (they are learned as
-healthy), several slips of opposite sign inside one revolution (they cancel),
-more than ``window`` samples of slip within one block (the search is centred
-on the lag at the block's start) or a whole tooth pitch at once, anything on
-an encoder with an index channel that re-aligns every revolution (then no lag
-persists), and anything where it turned itself off: the bearing and gearbox
-recordings of ``gearwatch evaluate`` (time-sampled, resampled to angle)
-calibrate at 0.7 to 3 samples of lag noise, so it is off for them.
+healthy), several slips of opposite sign inside one revolution or within
+two revolutions of each other (they cancel before they persist), more than
+``window`` samples of slip within one block (the search is centred on the
+lag at the block's start) or a whole tooth pitch at once, a slip during a
+fault so severe or so fast-changing that the lag scatter nears half a sample
+even against the followed template (on the simulated spall the worst seed
+reaches 0.35 at day 300; a gearbox changing within the reference's memory of
+about 64 revolutions is not followed), a fractional drift of the lag (it is
+followed, as a fault is), anything on an encoder with an index channel that
+re-aligns every revolution (then no lag persists), and anything where it
+turned itself off: the bearing and gearbox recordings of ``gearwatch
+evaluate`` (time-sampled, resampled to angle) calibrate at 0.7 to 3 samples
+of lag noise, so it is off for them.
 
 Time-sampled revolutions. A revolution resampled from time samples (a tacho,
 or the nominal speed) has no encoder pulse to miss: its lag wanders with the
@@ -57,8 +85,12 @@ agents resample), a check that turns itself off for noise warns once per
 asset, and the warning says what to do.
 
 The sums and the correlation are computed so that a row's result does not
-depend on the rows it came with (``cumsum`` and elementwise sums, no BLAS),
-so a server fed in batches and a replay fed file by file hold the same state.
+depend on the rows it came with (``cumsum`` and elementwise sums, no BLAS;
+the reference updates at fixed counts of tracked revolutions), so a server
+fed in batches and a replay fed file by file hold the same state.
+
+State: version 2 adds the reference and the lag history; a version-1 state
+is restored with the meaning `EncoderSlipTracker.restore_state` documents.
 """
 
 from __future__ import annotations
@@ -72,6 +104,8 @@ from numpy.typing import NDArray
 
 from gearwatch.plugins.detector import Block, StateError
 from gearwatch.plugins.state_codec import decode_array, encode_array
+from gearwatch.server.sensor_faults.slip_reference import EPOCH, SlipReference
+from gearwatch.server.sensor_faults.slip_sums import LearningSums, running_sum
 
 __all__ = ["MIN_SAMPLES_PER_REV", "EncoderSlipTracker", "lags"]
 
@@ -80,18 +114,10 @@ log = logging.getLogger(__name__)
 MIN_SAMPLES_PER_REV = 16
 """Below this a one-sample lag is a large fraction of a tooth pitch: the check stays off."""
 
-_STATE_VERSION = 1
-_STRONG_LINE = 0.1
-"""Lines used for the lag: template amplitude at least this share of the strongest line's.
-
-The dominant shaft-synchronous lines of a gear signal are its mesh harmonics,
-which a developing fault modulates but does not move. Weaker lines, among them
-the structural resonances that a fault's impacts excite, would pull the lag
-towards wherever the impacts fall once the fault grows.
-"""
-_NOISE_FLOOR = 1e-12
-"""Per-bin noise power floor, relative to the largest bin, so an empty bin cannot explode."""
-
+_STATE_VERSION = 2
+"""2 added the adaptive reference and the lag history; 1 is restored as `restore_state` says."""
+_PERSIST = 3
+"""Revolutions whose median lag decides a slip: a step is one that two of three keep."""
 Complex = NDArray[np.complex128]
 
 _TIME_SAMPLED = "the revolutions are resampled from time samples: no encoder pulse to miss"
@@ -102,15 +128,6 @@ def _spectra(rows: Block) -> Complex:
     spectra = np.fft.rfft(rows, axis=1)
     spectra[:, 0] = 0.0
     return spectra
-
-
-def _bin_weights(p: int) -> NDArray[np.float64]:
-    """How often each one-sided bin counts in the two-sided sum: 0 (DC), 2, 1 (Nyquist)."""
-    weights = np.full(p // 2 + 1, 2.0)
-    weights[0] = 0.0
-    if p % 2 == 0:
-        weights[-1] = 1.0
-    return weights
 
 
 def lags(
@@ -162,66 +179,6 @@ def lags(
     return np.asarray(grid[peak] + np.clip(delta, -0.5, 0.5), dtype=np.float64)
 
 
-def _running_sum(total: NDArray[Any], rows: NDArray[Any]) -> NDArray[Any]:
-    """``total`` plus each row in turn: the same bits whatever blocks the rows came in."""
-    return np.asarray(np.cumsum(np.concatenate([total[None], rows]), axis=0)[-1])
-
-
-class _Accumulator:
-    """Running sums of spectra and their power: template and per-bin noise, without keeping rows."""
-
-    def __init__(self, bins: int) -> None:
-        self.count = 0
-        self.sum = np.zeros(bins, dtype=np.complex128)
-        self.power = np.zeros(bins, dtype=np.float64)
-
-    def add(self, spectra: Complex) -> None:
-        """Add rows one after the other (``cumsum``), so any cut into blocks sums the same."""
-        self.count += spectra.shape[0]
-        self.sum = _running_sum(self.sum, spectra)
-        self.power = _running_sum(self.power, spectra.real**2 + spectra.imag**2)
-
-    def matched(self, p: int) -> Complex:
-        """Template over noise power per bin, weighted, rounded to float32 (as it is stored)."""
-        template = self.sum / self.count
-        noise = self.power / self.count - (template.real**2 + template.imag**2)
-        noise = np.maximum(noise, _NOISE_FLOOR * max(float(noise.max()), 1e-300))
-        power = template.real**2 + template.imag**2
-        strong = power >= _STRONG_LINE**2 * float(power.max())
-        # A degenerate learning period (a handful of near-identical revolutions)
-        # leaves no usable noise estimate: such bins contribute nothing.
-        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
-            ratio = np.where(strong, template / noise, 0.0)
-        matched = np.where(np.isfinite(ratio), ratio, 0.0) * _bin_weights(p)
-        return _round32(np.asarray(matched, dtype=np.complex128))
-
-    def to_state(self) -> dict[str, Any]:
-        return {
-            "count": self.count,
-            "sum": encode_array(np.stack([self.sum.real, self.sum.imag])),
-            "power": encode_array(self.power),
-        }
-
-    @classmethod
-    def from_state(cls, state: Mapping[str, Any], bins: int) -> _Accumulator:
-        acc = cls(bins)
-        pair = decode_array(state["sum"])
-        power = decode_array(state["power"])
-        if pair.shape != (2, bins) or power.shape != (bins,):
-            raise StateError(f"encoder-slip sums have shapes {pair.shape}, {power.shape}")
-        acc.count = int(state["count"])
-        acc.sum = pair[0] + 1j * pair[1]
-        acc.power = power
-        return acc
-
-
-def _round32(values: Complex) -> Complex:
-    """``values`` as float32 pairs, so the in-memory filter equals the stored one bit for bit."""
-    return values.real.astype(np.float32).astype(np.float64) + 1j * values.imag.astype(
-        np.float32
-    ).astype(np.float64)
-
-
 def _encode_complex(values: Complex) -> dict[str, Any]:
     return encode_array(np.stack([values.real, values.imag]), dtype="float32")
 
@@ -234,7 +191,7 @@ def _decode_complex(state: Mapping[str, Any], bins: int) -> Complex:
 
 
 class EncoderSlipTracker:
-    """Learns a revolution template, then flags revolutions whose lag jumps by a sample.
+    """Learns a revolution template, then flags revolutions whose lag steps by a sample and stays.
 
     Parameters
     ----------
@@ -278,11 +235,13 @@ class EncoderSlipTracker:
         self._max_noise = max_noise
         self._min_calibration = min_calibration
         self._p: int | None = None
-        self._acc: _Accumulator | None = None
+        self._acc: LearningSums | None = None
         self._calibration: Complex | None = None
         self._lag_count = 0
         self._lag_sumsq = 0.0
         self._matched: Complex | None = None
+        self._reference: SlipReference | None = None
+        self._history = [0.0] * (_PERSIST - 1)
         self.enabled: bool | None = None
         """None while learning; then whether jumps are detected for this asset."""
         self.noise: float | None = None
@@ -314,7 +273,7 @@ class EncoderSlipTracker:
     def _check_length(self, p: int) -> None:
         if self._p is None:
             self._p = p
-            self._acc = _Accumulator(p // 2 + 1)
+            self._acc = LearningSums(p // 2 + 1)
             if not self._encoder_clocked:
                 self._finish(None, _TIME_SAMPLED)
             elif p < MIN_SAMPLES_PER_REV:
@@ -342,7 +301,7 @@ class EncoderSlipTracker:
                 part, self._calibration, samples_per_rev=self._p, centre=0, window=self._window
             )
             self._lag_count += more
-            self._lag_sumsq = float(_running_sum(np.array(self._lag_sumsq), measured**2))
+            self._lag_sumsq = float(running_sum(np.array(self._lag_sumsq), measured**2))
             acc.add(part)
             taken += more
         if acc.count == self._first_half + self._second_half:
@@ -366,7 +325,12 @@ class EncoderSlipTracker:
                 "encoder's signal and the sensor, or raise pulse_max_noise",
             )
             return
-        self._finish(noise, None, matched)
+        bins = np.flatnonzero(matched)
+        count = self._acc.count
+        self._reference = SlipReference.from_learning(
+            bins, self._p, self._acc.sum[bins] / count, self._acc.power[bins] / count
+        )
+        self._finish(noise, None, self._reference.matched(self._p // 2 + 1))
 
     def _finish(
         self, noise: float | None, why_off: str | None, matched: Complex | None = None
@@ -381,26 +345,53 @@ class EncoderSlipTracker:
             log.warning("asset %s: missed-pulse check off: %s", self._label, why_off)
 
     def _track(self, spectra: Complex) -> NDArray[np.bool_]:
-        assert self._matched is not None
-        assert self._p is not None
-        found = lags(
+        """Decide each row in turn, cut at the reference's epoch ends (so at fixed row counts)."""
+        reference = self._reference
+        assert reference is not None
+        jumped = np.zeros(spectra.shape[0], dtype=np.bool_)
+        start = 0
+        while start < spectra.shape[0]:
+            stop = min(spectra.shape[0], start + EPOCH - reference.rows)
+            jumped[start:stop] = self._track_part(spectra[start:stop], reference)
+            start = stop
+        return jumped
+
+    def _track_part(self, spectra: Complex, reference: SlipReference) -> NDArray[np.bool_]:
+        """Lags against the current filter, the persistence decision, then the reference update."""
+        assert self._matched is not None and self._p is not None
+        coarse = lags(
             spectra, self._matched, samples_per_rev=self._p, centre=self.offset, window=self._window
         )
-        whole = np.rint(found)
-        previous = np.concatenate(([self.offset], whole[:-1]))
-        self.offset = int(whole[-1])
-        return np.asarray(whole != previous, dtype=np.bool_)
+        found = reference.refine(spectra[:, reference.bins], coarse)
+        jumped = np.zeros(found.shape[0], dtype=np.bool_)
+        offsets = np.zeros(found.shape[0], dtype=np.int64)
+        keep = np.zeros(found.shape[0], dtype=np.bool_)
+        for i, lag in enumerate(found.tolist()):
+            recent = [*self._history, lag - self.offset]
+            step = int(np.rint(sorted(recent)[len(recent) // 2]))
+            if step != 0:
+                self.offset += step
+                recent = [d - step for d in recent]
+                jumped[i] = True
+            self._history = recent[1:]
+            offsets[i] = self.offset
+            keep[i] = abs(recent[-1]) <= 0.5
+        aligned = spectra[:, reference.bins] * np.exp(-1j * np.outer(offsets, reference.omega))
+        if reference.add(aligned, keep):
+            self._matched = reference.matched(self._p // 2 + 1)
+        return jumped
 
     # -- state -------------------------------------------------------------------
 
     def save_state(self) -> dict[str, Any]:
-        """Plain data: the learning sums while learning, the matched filter afterwards."""
+        """Plain data: the learning sums while learning; then filter, reference and lag history."""
         return {
             "version": _STATE_VERSION,
             "samples_per_rev": self._p,
             "enabled": self.enabled,
             "noise": self.noise,
             "offset": self.offset,
+            "history": list(self._history),
             "lag_count": self._lag_count,
             "lag_sumsq": self._lag_sumsq,
             "sums": None if self._acc is None else self._acc.to_state(),
@@ -408,17 +399,29 @@ class EncoderSlipTracker:
             if self._calibration is None
             else _encode_complex(self._calibration),
             "matched": None if self._matched is None else _encode_complex(self._matched),
+            "reference": None if self._reference is None else self._reference.to_state(),
         }
 
     def restore_state(self, state: Mapping[str, Any]) -> None:
-        """Restore `save_state` output; raises `StateError` if it does not fit."""
-        if state.get("version") != _STATE_VERSION:
-            raise StateError(f"encoder-slip state version {state.get('version')!r}")
+        """Restore `save_state` output; raises `StateError` if it does not fit.
+
+        A version-1 state (saved before the reference followed the gearbox)
+        holds a fixed filter, the whole-sample offset and no lag history. It
+        is restored as exactly that: the offset is taken as the slips so far,
+        the two revolutions before are taken at that offset (history zero),
+        and the version-1 filter is used until the first `EPOCH` tracked
+        revolutions have seeded the reference, which then replaces it. A
+        version-1 state saved during a large fault may so flag in that first
+        epoch what version 1 would have flagged.
+        """
+        version = state.get("version")
+        if version not in (1, _STATE_VERSION):
+            raise StateError(f"encoder-slip state version {version!r}")
         try:
             p = state["samples_per_rev"]
             bins = 0 if p is None else int(p) // 2 + 1
             sums, calibration, matched = state["sums"], state["calibration"], state["matched"]
-            self._acc = None if sums is None else _Accumulator.from_state(sums, bins)
+            self._acc = None if sums is None else LearningSums.from_state(sums, bins)
             self._calibration = None if calibration is None else _decode_complex(calibration, bins)
             self._matched = None if matched is None else _decode_complex(matched, bins)
             self._p = None if p is None else int(p)
@@ -427,7 +430,24 @@ class EncoderSlipTracker:
             self.offset = int(state["offset"])
             self._lag_count = int(state["lag_count"])
             self._lag_sumsq = float(state["lag_sumsq"])
+            self._reference, self._history = self._restore_tracking(state, version)
         except (KeyError, TypeError, ValueError) as exc:
             raise StateError(f"encoder-slip state is incomplete: {exc}") from exc
-        if self.enabled and self._matched is None:
-            raise StateError("an enabled encoder-slip state must hold its matched filter")
+        if self.enabled and (self._matched is None or self._reference is None):
+            raise StateError("an enabled encoder-slip state must hold its filter and reference")
+
+    def _restore_tracking(
+        self, state: Mapping[str, Any], version: int
+    ) -> tuple[SlipReference | None, list[float]]:
+        """The reference and lag history of a state (version 1: seeded afresh, see above)."""
+        quiet = [0.0] * (_PERSIST - 1)
+        if self._p is None or self._matched is None:
+            return None, quiet
+        if version == 1:
+            return SlipReference(np.flatnonzero(self._matched), self._p, None, None, 0), quiet
+        history = [float(d) for d in state["history"]]
+        if len(history) != _PERSIST - 1 or not all(np.isfinite(history)):
+            raise StateError(f"encoder-slip lag history {history!r}")
+        reference = state["reference"]
+        restored = None if reference is None else SlipReference.from_state(reference, self._p)
+        return restored, history

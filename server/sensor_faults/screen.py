@@ -43,10 +43,12 @@ guard a gear signal peaking at 26 codes had 30 % of its revolutions called
 clipped.)
 
 ``missed_pulse``
-    The revolution's angular lag against the healthy synchronous average
-    jumped by a whole sample (`gearwatch.server.sensor_faults.encoder_slip` explains the
-    method and its limits); evaluated only on revolutions that passed the two
-    checks above, and only once the learning period has calibrated it.
+    The revolution's angular lag stepped by a whole sample and the next
+    revolutions kept it (flagged one or two revolutions after the slip), measured
+    against a synchronous average that follows a slowly growing fault
+    (`gearwatch.server.sensor_faults.encoder_slip` explains the method and its
+    limits); evaluated only on revolutions that passed the two checks above, and
+    only once the learning period has calibrated it.
 
 Limits: the exact-value checks see clipping and freezing in *angular* samples,
 as an encoder-triggered converter produces them. A time-sampled signal

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import numpy as np
 import pytest
 
 from gearwatch.agent.simulator import GearboxModel, GearboxSimulator
+from gearwatch.plugins.detector import StateError
 from gearwatch.server.sensor_faults.encoder_slip import EncoderSlipTracker, lags
+from gearwatch.server.sensor_faults.slip_reference import EPOCH
 
 SPR = 1200
 LEARN = 50
@@ -70,7 +73,7 @@ def test_a_healthy_life_with_a_growing_spall_is_never_a_slip(
 
 @pytest.mark.parametrize(
     ("position", "expected"),
-    [(0, 3), (100, 3), (500, 3), (700, 4), (1199, 4)],
+    [(0, 4), (100, 4), (500, 4), (700, 5), (1199, 5)],
     ids=["start", "early", "before-half", "after-half", "last-sample"],
 )
 def test_a_missed_pulse_flags_one_revolution(
@@ -78,7 +81,9 @@ def test_a_missed_pulse_flags_one_revolution(
 ) -> None:
     encoder, slips = learned
     rows = encoder.revolutions(40, missed=3 * SPR + position)  # in revolution 3
-    assert flagged(slips, rows) == [expected]  # the slip revolution, or the next one
+    # a slip is decided when two of three revolutions keep it: one revolution after the slip
+    # revolution when the pulse went missing in its first half, two after it otherwise
+    assert flagged(slips, rows) == [expected]
     assert slips.offset == 1
     assert flagged(slips, encoder.revolutions(100, 4.0)) == []  # the new lag is kept
 
@@ -87,7 +92,7 @@ def test_an_extra_pulse_flags_one_revolution_the_other_way(
     learned: tuple[Encoder, EncoderSlipTracker],
 ) -> None:
     encoder, slips = learned
-    assert flagged(slips, encoder.revolutions(20, extra=5 * SPR + 10)) == [5]
+    assert flagged(slips, encoder.revolutions(20, extra=5 * SPR + 10)) == [6]  # kept by 5 and 6
     assert slips.offset == -1
 
 
@@ -96,7 +101,7 @@ def test_slips_add_up_across_blocks(learned: tuple[Encoder, EncoderSlipTracker])
     first = flagged(slips, encoder.revolutions(16, missed=2 * SPR + 50))
     second = flagged(slips, encoder.revolutions(16, missed=9 * SPR + 50))
     third = flagged(slips, encoder.revolutions(16, missed=9 * SPR + 50))
-    assert (first, second, third) == ([2], [9], [9])
+    assert (first, second, third) == ([3], [10], [10])  # each decided one revolution on
     assert slips.offset == 3
 
 
@@ -122,7 +127,7 @@ def test_learning_continues_across_blocks_of_any_size() -> None:
     whole, pieces = tracker(), tracker()
     at_once = np.flatnonzero(whole.observe(rows)).tolist()
     in_pieces = flagged(pieces, rows, block=7)
-    assert at_once == in_pieces == [LEARN + 5]
+    assert at_once == in_pieces == [LEARN + 6]
     assert whole.save_state() == pieces.save_state()
 
 
@@ -133,7 +138,7 @@ def test_a_restored_tracker_continues_exactly(learned: tuple[Encoder, EncoderSli
     twin = tracker()
     twin.restore_state(state)
     rows = encoder.revolutions(30, missed=12 * SPR + 3)
-    assert flagged(twin, rows) == flagged(slips, rows) == [12]
+    assert flagged(twin, rows) == flagged(slips, rows) == [13]
     assert twin.save_state() == slips.save_state()
 
 
@@ -146,3 +151,47 @@ def test_lags_finds_whole_and_fractional_shifts() -> None:
     rows = np.vstack([np.roll(template, -shift) for shift in (-2, 0, 1, 3)])
     found = lags(np.fft.rfft(rows), matched, samples_per_rev=p, centre=0, window=3)
     np.testing.assert_allclose(found, [-2, 0, 1, 3], atol=1e-6)
+
+
+def as_version_1(state: dict[str, Any]) -> dict[str, Any]:
+    """``state`` laid out as version 1 saved it: no lag history, no adaptive reference."""
+    old = {key: value for key, value in state.items() if key not in ("history", "reference")}
+    old["version"] = 1
+    return old
+
+
+def test_a_version_1_state_keeps_its_filter_until_an_epoch_seeds_the_reference(
+    learned: tuple[Encoder, EncoderSlipTracker],
+) -> None:
+    encoder, slips = learned
+    assert flagged(slips, encoder.revolutions(10, missed=2 * SPR)) == [3]
+    state = as_version_1(json.loads(json.dumps(slips.save_state(), allow_nan=False)))
+    twin = tracker()
+    twin.restore_state(state)
+    restored = twin.save_state()
+    assert restored["version"] == 2 and restored["offset"] == 1 and restored["history"] == [0, 0]
+    assert restored["matched"] == state["matched"] and restored["reference"]["template"] is None
+    assert flagged(twin, encoder.revolutions(EPOCH)) == []  # one epoch on the version-1 filter
+    seeded = twin.save_state()
+    assert seeded["reference"]["template"] is not None and seeded["matched"] != state["matched"]
+    assert flagged(twin, encoder.revolutions(30, missed=12 * SPR + 3)) == [13]
+    assert twin.offset == 2
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"version": 3}, "version 3"),
+        ({"history": [0.0]}, "lag history"),
+        ({"history": [0.0, float("nan")]}, "lag history"),
+        ({"reference": None}, "filter and reference"),
+    ],
+    ids=["unknown-version", "short-history", "nan-history", "no-reference"],
+)
+def test_a_state_that_does_not_fit_is_refused(
+    learned: tuple[Encoder, EncoderSlipTracker], change: dict[str, Any], message: str
+) -> None:
+    _, slips = learned
+    state = {**slips.save_state(), **change}
+    with pytest.raises(StateError, match=message):
+        tracker().restore_state(state)
