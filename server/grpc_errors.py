@@ -16,6 +16,7 @@ import grpc
 from gearwatch.server.baseline import BaselineError
 from gearwatch.server.frames import ProtocolError, Rejection
 from gearwatch.server.store_file import StoreFullError
+from gearwatch.server.store_postgres_fence import OwnershipLostError
 
 __all__ = [
     "AssetNotFoundError",
@@ -112,6 +113,8 @@ def status_for(exc: BaseException) -> tuple[grpc.StatusCode, str]:
         return grpc.StatusCode.INVALID_ARGUMENT, str(exc)
     if isinstance(exc, LengthConflictError):
         return grpc.StatusCode.UNAVAILABLE, str(exc)
+    if isinstance(exc, OwnershipLostError):  # a shared store: another replica has the asset
+        return grpc.StatusCode.UNAVAILABLE, "another server took this asset over: reconnect"
     if isinstance(exc, StoreFullError):  # the server's own paths stay in its log
         return grpc.StatusCode.UNAVAILABLE, (
             "the server's state store disk is full: nothing of this batch was stored; "

@@ -16,8 +16,10 @@ from contextlib import closing
 from pathlib import Path
 from typing import Any
 
+import grpc
 import pytest
 
+from gearwatch.server.grpc_errors import status_for
 from gearwatch.server.state import AssetState
 from gearwatch.server.store import SqliteStateStore, StoreError
 from gearwatch.server.store_postgres import OwnershipLostError, PostgresStateStore
@@ -340,3 +342,9 @@ def test_without_psycopg_sqlite_still_opens_and_a_url_says_what_to_install(
     assert done.returncode == 1 and (tmp_path / "s.sqlite").exists()
     assert "StoreError" in done.stderr and "pip install 'gearwatch[postgresql]'" in done.stderr
     assert "secret" not in done.stderr
+
+
+def test_a_lost_ownership_ends_the_stream_unavailable_so_the_agent_reconnects() -> None:
+    """The agent retries UNAVAILABLE; the balancer then routes it to the asset's new owner."""
+    code, message = status_for(OwnershipLostError("gb: ownership lost (epoch 3)", "gb"))
+    assert code is grpc.StatusCode.UNAVAILABLE and "reconnect" in message
