@@ -23,15 +23,16 @@ import logging
 import math
 import threading
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from gearwatch.agent.channels import ChannelCut, ChannelCutter, VibrationChannel
 from gearwatch.agent.sources import MAX_BLOCK, Pacer, RevolutionBlock, SourceError
 from gearwatch.agent.speed import SpeedEstimator
-from gearwatch.agent.stream_framing import Cut, StreamCutter
+from gearwatch.agent.stream_framing import StreamCutter
 
 __all__ = ["UNKNOWN_LOSS", "LiveSource", "Piece", "SampleRing"]
 
@@ -174,10 +175,14 @@ class LiveSource:
         stops it; called when the first block is wanted.
     samples_per_rev : int
         Columns of every block.
-    channel, tacho_channel : int
-        The vibration's column of the ring's frames and the pulse's (or None).
+    channels : sequence of VibrationChannel
+        The vibration channels, their ids and columns of the ring's frames
+        (`gearwatch.agent.channels`), all cut at the same boundaries.
+    tacho_channel : int or None
+        The pulse's column.
     new_cutter : callable
-        A fresh `StreamCutter` (one at the start, another after every loss).
+        A fresh `StreamCutter` (one per channel at the start, and again after
+        every loss).
     revolution_frames : float
         Frames per revolution at the nominal speed: how a loss's size becomes
         a count of revolutions.
@@ -198,7 +203,7 @@ class LiveSource:
         start: Callable[[], tuple[SampleRing, Callable[[], None]]],
         *,
         samples_per_rev: int,
-        channel: int,
+        channels: Sequence[VibrationChannel],
         tacho_channel: int | None,
         new_cutter: Callable[[], StreamCutter],
         revolution_frames: float,
@@ -210,7 +215,8 @@ class LiveSource:
         self.name = name
         self._start = start
         self._spr = samples_per_rev
-        self._channel = channel
+        self._channels = tuple(channels)
+        self._channel = self._channels[0].column
         self._tacho = tacho_channel
         self._new_cutter = new_cutter
         self._revolution_frames = revolution_frames
@@ -247,7 +253,7 @@ class LiveSource:
         except Exception as exc:
             raise SourceError(f"{self.name}: cannot start: {exc}") from exc
         self.ring = ring
-        cutter = self._new_cutter()
+        cutter = self._fresh_cutter()
         try:
             while not self._done():
                 piece = ring.pop(timeout=1.0)
@@ -262,7 +268,13 @@ class LiveSource:
             yield from self._emit(cutter.finish())
             if self._lost_pending:  # a loss with no revolution after it is reported too
                 empty = np.empty((0, self._spr))
-                yield RevolutionBlock(empty, np.empty(0), lost_before=self._lost_pending)
+                yield RevolutionBlock(
+                    empty,
+                    np.empty(0),
+                    lost_before=self._lost_pending,
+                    channel=self._channels[0].name,
+                    more_channels=tuple((c.name, empty) for c in self._channels[1:]),
+                )
                 self._lost_pending = 0
         finally:
             stop()
@@ -271,14 +283,16 @@ class LiveSource:
     def _done(self) -> bool:
         return self._max is not None and self.revolutions >= self._max
 
-    def _cut(self, cutter: StreamCutter, frames: NDArray[np.float64]) -> Cut:
-        vibration = frames[:, self._channel]
-        if self._estimator is not None:
-            self._estimator.push(vibration)
-        tacho = None if self._tacho is None else frames[:, self._tacho]
-        return cutter.push(vibration, tacho)
+    def _fresh_cutter(self) -> ChannelCutter:
+        return ChannelCutter(self._channels, self._new_cutter)
 
-    def _on_loss(self, lost: int, cutter: StreamCutter) -> StreamCutter:
+    def _cut(self, cutter: ChannelCutter, frames: NDArray[np.float64]) -> ChannelCut:
+        if self._estimator is not None:
+            self._estimator.push(frames[:, self._channel])
+        tacho = None if self._tacho is None else frames[:, self._tacho]
+        return cutter.push(frames, tacho)
+
+    def _on_loss(self, lost: int, cutter: ChannelCutter) -> ChannelCutter:
         """Count the revolutions a hole held, and restart the cutting after it."""
         if lost == UNKNOWN_LOSS:
             revolutions = 1
@@ -295,15 +309,15 @@ class LiveSource:
         )
         if self._estimator is not None:
             self._estimator.reset()
-        return self._new_cutter()
+        return self._fresh_cutter()
 
-    def _emit(self, cut: Cut) -> Iterator[RevolutionBlock]:
-        rows, speeds = cut.rows, cut.speeds_rpm
+    def _emit(self, cut: ChannelCut) -> Iterator[RevolutionBlock]:
         if self._max is not None:
-            rows = rows[: self._max - self.revolutions]
-            speeds = None if speeds is None else speeds[: rows.shape[0]]
-        for first in range(0, rows.shape[0], MAX_BLOCK):
-            part = rows[first : first + MAX_BLOCK]
+            cut = cut.select(slice(0, self._max - self.revolutions))
+        speeds = cut.cut.speeds_rpm
+        for first in range(0, len(cut), MAX_BLOCK):
+            piece = cut.select(slice(first, first + MAX_BLOCK))
+            part = piece.cut.rows
             if speeds is not None:
                 speed: float | NDArray[np.float64] | None = speeds[first : first + MAX_BLOCK]
                 if self._fs is not None and speeds.size:
@@ -314,4 +328,11 @@ class LiveSource:
                 speed = self._speed
             self.revolutions += part.shape[0]
             lost, self._lost_pending = self._lost_pending, 0
-            yield RevolutionBlock(part, self._pacer.stamp(part.shape[0]), speed, lost_before=lost)
+            yield RevolutionBlock(
+                part,
+                self._pacer.stamp(part.shape[0]),
+                speed,
+                lost_before=lost,
+                channel=self._channels[0].name,
+                more_channels=piece.more,
+            )

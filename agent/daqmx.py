@@ -43,9 +43,10 @@ import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 from gearwatch.agent.acquisition import LiveSource, SampleRing
+from gearwatch.agent.channels import VibrationChannel, vibration_channels
 from gearwatch.agent.config import ConfigError
 from gearwatch.agent.daqmx_plan import (
     AnalogChannel,
@@ -94,7 +95,16 @@ class DaqmxOptions:
     physical_channels: tuple[str, ...] | str = field(
         metadata=bounds(help="analog inputs, e.g. Dev1/ai0 (the first is the vibration's)")
     )
-    channel: int = field(default=0, metadata=bounds(minimum=0, help="0-based vibration input"))
+    channel: int | tuple[int, ...] = field(
+        default=0,
+        metadata=bounds(
+            minimum=0, help="0-based vibration input, or a list (several sensors: ch0, ch1, ...)"
+        ),
+    )
+    vibration_channels: tuple[Any, ...] | None = field(
+        default=None,
+        metadata=bounds(help="several sensors with names: a list of {name: ID, column: INPUT}"),
+    )
     clock: Literal["encoder", "internal"] = field(
         metadata=bounds(help="encoder: the encoder's pulses clock the samples; internal: fs")
     )
@@ -141,8 +151,7 @@ class DaqmxOptions:
     )
 
     def __post_init__(self) -> None:
-        if self.channel >= len(self.inputs()):
-            raise OptionError("channel", f"an input below {len(self.inputs())}")
+        self.vibration()  # raises OptionError for a channel outside the inputs
         if self.clock == "encoder":
             if self.clock_terminal is None or self.max_rate is None:
                 raise OptionError("clock_terminal", "a PFI terminal, with max_rate, for encoder")
@@ -154,6 +163,12 @@ class DaqmxOptions:
             raise OptionError("counter_terminal", "given with counter, or neither")
         if self.iepe_current_ma and self.coupling == "dc":
             log.warning("nidaqmx: IEPE with DC coupling: the sensor's bias stays in the signal")
+
+    def vibration(self) -> tuple[VibrationChannel, ...]:
+        """The vibration channels, their ids and inputs (`gearwatch.agent.channels`)."""
+        return vibration_channels(
+            self.channel, self.vibration_channels, inputs=len(self.inputs()), inputs_name="inputs"
+        )
 
     def inputs(self) -> tuple[str, ...]:
         """The analog inputs, as a tuple."""
@@ -252,10 +267,10 @@ def live_source(
     # Frames a revolution, to size a loss (with a tacho and no rpm: 1 s until a speed is measured).
     revolution = float(framing.samples_per_rev) if fs is None else fs * 60 / rpm if rpm else fs
     return LiveSource(
-        f"nidaqmx {plan.channels[options.channel].physical}",
+        f"nidaqmx {', '.join(plan.channels[c.column].physical for c in options.vibration())}",
         start,
         samples_per_rev=framing.samples_per_rev,
-        channel=options.channel,
+        channels=options.vibration(),
         tacho_channel=len(plan.channels) if plan.tacho is not None else None,
         new_cutter=_cutter(plan, context),
         revolution_frames=revolution,

@@ -25,12 +25,20 @@ def encode_revolution(
     speed_rpm: float | None,
     *,
     load: float | None = None,
+    channel: str = "",
 ) -> bytes:
     """One revolution as a record: a serialised ``gearwatch.v1.Frame`` without asset or number.
 
     The wire's own encoding, so a record read back needs only its asset and
     sequence set, and a newer agent reading an older buffer reads its fields.
     ``speed_rpm`` and ``load`` are left unset (absent on the wire) when unknown.
+
+    The vibration ``channel`` travels in the record as ``Frame.channel`` (field
+    8). The default channel ("") is not serialised at all (proto3 leaves an
+    empty string out), so a default-channel record is byte for byte what an
+    agent wrote before channels existed, and a buffer written by such an agent
+    reads back as default-channel frames: the disk buffer's format (version 1,
+    `gearwatch.agent.disk_buffer.record_format`) did not change.
     """
     return ingest_pb2.Frame(
         samples_per_rev=samples_per_rev,
@@ -38,6 +46,7 @@ def encode_revolution(
         speed_rpm=speed_rpm,
         samples=samples,
         load=load,
+        channel=channel,
     ).SerializeToString()
 
 

@@ -17,6 +17,12 @@ one revolution, at angle θ in pinion revolutions, is the sum of
 
 The simulator keeps its angle between calls, so consecutive calls form one
 continuous signal, as an agent streaming revolutions would see.
+
+*Several sensors.* `GearboxSimulator.sensor_revolutions` gives the same
+revolutions as seen by several accelerometers (`SensorPath`): one gear, one
+excitation, each sensor with the gain of its own transfer path, its own
+noise, and its own share of the spall's impact (a sensor near the damaged
+gear sees it stronger than one across the casing).
 """
 
 from __future__ import annotations
@@ -27,7 +33,31 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["GearboxModel", "GearboxSimulator"]
+__all__ = ["GearboxModel", "GearboxSimulator", "SensorPath"]
+
+
+@dataclass(frozen=True)
+class SensorPath:
+    """One simulated accelerometer: its channel id and its transfer path from the gears.
+
+    ``gain`` scales everything the sensor sees (mesh, impacts, spall), as the
+    path's attenuation does; ``spall_gain`` scales the spalled tooth's impact
+    on top of it (above 1: the sensor is nearer the damaged gear than the
+    others); ``noise`` is its own measurement noise (None: the model's).
+    """
+
+    name: str
+    gain: float = 1.0
+    spall_gain: float = 1.0
+    noise: float | None = None
+
+    def __post_init__(self) -> None:
+        for key in ("gain", "spall_gain"):
+            value = getattr(self, key)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"sensor {self.name!r}: {key} must be a number >= 0, got {value}")
+        if self.noise is not None and not (math.isfinite(self.noise) and self.noise >= 0):
+            raise ValueError(f"sensor {self.name!r}: noise must be >= 0, got {self.noise}")
 
 
 @dataclass(frozen=True)
@@ -165,18 +195,56 @@ class GearboxSimulator:
             mesh += amplitude * np.cos(h * m.pinion_teeth * pinion_turn + self._phase[h - 1])
         return np.asarray(mesh * modulation, dtype=np.float64)
 
-    def _impacts(self, count: int, day: float) -> NDArray[np.float64]:
-        """Resonance impacts at every tooth mesh, plus the spalled tooth's extra impact."""
+    def sensor_revolutions(
+        self, count: int, day: float, sensors: tuple[SensorPath, ...]
+    ) -> list[NDArray[np.float64]]:
+        """The next ``count`` revolutions as each of ``sensors`` measures them (one array each).
+
+        One excitation (mesh, impacts, the spall's jitter, the load) for all,
+        then each sensor's path gain, spall share and noise.
+        """
+        if count < 0:
+            raise ValueError(f"count must be >= 0, got {count}")
+        m = self.model
+        spr = m.samples_per_rev
+        theta = self._revolution + np.arange(count * spr) / spr
+        mesh = self._mesh(theta)
+        healthy, spall = self._impulses(count, day)
+        healthy_impacts = self._ring(healthy)
+        spall_impacts = self._ring(spall)
+        load = 1.0 + m.load_jitter * self._rng.standard_normal((count, 1))
+        out = []
+        for sensor in sensors:
+            seen = mesh + healthy_impacts + sensor.spall_gain * spall_impacts
+            signal = seen.reshape(count, spr) * load * sensor.gain
+            noise = m.noise if sensor.noise is None else sensor.noise
+            signal += noise * self._rng.standard_normal(signal.shape)
+            out.append(signal * m.gain(day))
+        self._revolution += count
+        return out
+
+    def _impulses(self, count: int, day: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The impulses of every tooth mesh, and the spalled tooth's extra ones (zeros if none)."""
         m = self.model
         spr = m.samples_per_rev
         pitch = spr // m.pinion_teeth
-        impulses = np.zeros((count, spr))
-        impulses[:, : pitch * m.pinion_teeth : pitch] = m.mesh_impact
+        healthy = np.zeros((count, spr))
+        healthy[:, : pitch * m.pinion_teeth : pitch] = m.mesh_impact
+        extra = np.zeros((count, spr))
         spall = m.spall_amplitude(day)
         if spall > 0:
             jitter = np.clip(1.0 + m.spall_jitter * self._rng.standard_normal(count), 0.0, None)
             shift = self._rng.integers(-m.spall_position_jitter, m.spall_position_jitter + 1, count)
             position = (m.spall_tooth * pitch + shift) % spr
-            impulses[np.arange(count), position] += spall * jitter
+            extra[np.arange(count), position] = spall * jitter
+        return healthy, extra
+
+    def _ring(self, impulses: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The frame resonance's response to ``impulses``, as one continuous signal."""
         flat = impulses.ravel()
         return np.asarray(np.convolve(flat, self._pulse)[: flat.shape[0]], dtype=np.float64)
+
+    def _impacts(self, count: int, day: float) -> NDArray[np.float64]:
+        """Resonance impacts at every tooth mesh, plus the spalled tooth's extra impact."""
+        healthy, spall = self._impulses(count, day)
+        return self._ring(healthy + spall)

@@ -166,7 +166,7 @@ def soundcard_source(options: SoundcardOptions, context: SourceContext) -> Sourc
         f"soundcard {options.device if options.device is not None else 'default'}",
         _timed(open_input(options, framing.fs), options.seconds),
         samples_per_rev=framing.samples_per_rev,
-        channel=options.channel,
+        channels=options.vibration(),
         tacho_channel=options.tacho_channel,
         new_cutter=lambda: make_cutter(options, context)[0],
         revolution_frames=framing.fs * 60.0 / rpm if rpm else framing.fs,

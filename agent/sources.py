@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gearwatch.agent.config import FramingConfig, SourceConfig
+from gearwatch.agent.simulator import SensorPath
 
 __all__ = [
     "MAX_BLOCK",
@@ -76,6 +77,16 @@ class RevolutionBlock:
         Revolutions lost just before this block (an acquisition overrun,
         `gearwatch.agent.acquisition`); the streaming client gives them
         sequence numbers and reports them to the server as a ``Gap``.
+    channel : str
+        The vibration channel ``samples`` is of (``Frame.channel``): "" for the
+        asset's default one, what a source of one sensor sends.
+    more_channels : tuple of (str, ndarray of shape (n, p_k))
+        The asset's other vibration channels over the same n revolutions, cut
+        at the same boundaries (the same tacho or encoder cut), by channel id.
+        The client sends one frame per channel per revolution, the revolution's
+        channels in this order (``channel`` first) with consecutive sequence
+        numbers; an overrun's ``lost_before`` revolutions are lost on every
+        channel.
     """
 
     samples: NDArray[np.float64]
@@ -83,6 +94,8 @@ class RevolutionBlock:
     speed_rpm: PerRevolution = None
     load: PerRevolution = None
     lost_before: int = 0
+    channel: str = ""
+    more_channels: tuple[tuple[str, NDArray[np.float64]], ...] = ()
 
     def __post_init__(self) -> None:
         if self.samples.ndim != 2 or self.timestamps.shape != (self.samples.shape[0],):
@@ -92,6 +105,15 @@ class RevolutionBlock:
             )
         if self.lost_before < 0:
             raise ValueError(f"lost_before must be >= 0, got {self.lost_before}")
+        names = [self.channel, *(name for name, _ in self.more_channels)]
+        if len(set(names)) != len(names):
+            raise ValueError(f"a block's channels must differ, got {names}")
+        for name, rows in self.more_channels:
+            if not name or rows.ndim != 2 or rows.shape[0] != self.samples.shape[0]:
+                raise ValueError(
+                    f"channel {name!r}: a named channel of {self.samples.shape[0]} revolutions "
+                    f"(shape (n, samples_per_rev)) is needed, got shape {rows.shape}"
+                )
         for name in ("speed_rpm", "load"):
             value = getattr(self, name)
             if isinstance(value, np.ndarray) and value.shape != self.timestamps.shape:
@@ -109,6 +131,10 @@ class RevolutionBlock:
     def loads(self) -> list[float | None]:
         """The load of each revolution (``None`` where unknown)."""
         return _each(self.load, len(self))
+
+    def channel_rows(self) -> list[tuple[str, NDArray[np.float64]]]:
+        """Every channel's revolutions, in sending order: ``channel`` first."""
+        return [(self.channel, self.samples), *self.more_channels]
 
 
 def _each(value: PerRevolution, count: int) -> list[float | None]:
@@ -208,6 +234,17 @@ class RevolutionGenerator(Protocol):
         ...
 
 
+@runtime_checkable
+class SensorGenerator(Protocol):
+    """A `RevolutionGenerator` of several sensors (`gearwatch.agent.simulator.GearboxSimulator`)."""
+
+    def sensor_revolutions(
+        self, count: int, day: float, sensors: tuple[SensorPath, ...]
+    ) -> list[NDArray[np.float64]]:
+        """The next ``count`` revolutions as each sensor measures them."""
+        ...
+
+
 class SimulatorSource:
     """Revolutions from a simulator, in accelerated time.
 
@@ -228,12 +265,17 @@ class SimulatorSource:
         Simulated day of the first revolution.
     max_revolutions : int or None
         Stop after this many (``None``: run until stopped).
+    sensors : tuple of SensorPath or None
+        Several accelerometers, one channel each
+        (`gearwatch.agent.simulator.GearboxSimulator.sensor_revolutions`);
+        None: one, the default channel.
     """
 
     def __init__(
         self,
         simulator: RevolutionGenerator,
         *,
+        sensors: tuple[SensorPath, ...] | None = None,
         samples_per_rev: int,
         speed_rpm: float,
         revolutions_per_day: float,
@@ -248,11 +290,29 @@ class SimulatorSource:
         self._pacer = pacer
         self._start_day = start_day
         self._max = max_revolutions
+        if sensors is not None and not isinstance(simulator, SensorGenerator):
+            raise TypeError(f"{type(simulator).__name__} cannot simulate several sensors")
+        self._sensors = sensors
 
     @property
     def samples_per_rev(self) -> int:
         """Columns of every block."""
         return self._spr
+
+    def _block(self, count: int, day: float) -> RevolutionBlock:
+        stamps = self._pacer.stamp(count)
+        if self._sensors is None:
+            return RevolutionBlock(self._simulator.revolutions(count, day), stamps, self._speed)
+        assert isinstance(self._simulator, SensorGenerator)
+        seen = self._simulator.sensor_revolutions(count, day, self._sensors)
+        names = [s.name for s in self._sensors]
+        return RevolutionBlock(
+            seen[0],
+            stamps,
+            self._speed,
+            channel=names[0],
+            more_channels=tuple(zip(names[1:], seen[1:], strict=True)),
+        )
 
     def blocks(self) -> Iterator[RevolutionBlock]:
         """Yield simulated blocks, the day advancing with every revolution."""
@@ -262,8 +322,7 @@ class SimulatorSource:
             if self._max is not None:
                 count = min(count, self._max - produced)
             day = self._start_day + produced / self._per_day
-            samples = self._simulator.revolutions(count, day)
-            yield RevolutionBlock(samples, self._pacer.stamp(count), self._speed)
+            yield self._block(count, day)
             produced += count
 
 

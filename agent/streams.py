@@ -48,11 +48,17 @@ import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol, cast
+from typing import Any, Protocol, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
+from gearwatch.agent.channels import (
+    ChannelCut,
+    ChannelCutter,
+    VibrationChannel,
+    vibration_channels,
+)
 from gearwatch.agent.config import ConfigError
 from gearwatch.agent.source_plugins.hookspec import SourceContext
 from gearwatch.agent.source_plugins.schema import OptionError, bounds
@@ -60,7 +66,6 @@ from gearwatch.agent.sources import MAX_BLOCK, Pacer, RevolutionBlock, Source, S
 from gearwatch.agent.speed import SpeedEstimator, mesh_speed_estimator
 from gearwatch.agent.stream_framing import (
     AngularCutter,
-    Cut,
     EdgeCutter,
     SteadyEdges,
     StreamCutter,
@@ -179,10 +184,11 @@ class StreamSource:
         its writer there, not when the agent is configured).
     samples_per_rev : int
         Columns of every block.
-    channels, channel, tacho_channel : int
-        Channels per frame, the vibration's and the pulse's (or ``None``).
-    cutter : StreamCutter
-        Turns samples into revolutions.
+    channels, tacho_channel : int
+        Channels per frame, and the pulse's (or ``None``).
+    cutter : ChannelCutter
+        Turns every vibration channel's samples into revolutions, at the same
+        boundaries (its channels: `gearwatch.agent.channels`).
     speed_rpm : float or None
         Stamped on revolutions whose speed the cutter does not measure.
     speed : SpeedEstimator or None
@@ -200,9 +206,8 @@ class StreamSource:
         *,
         samples_per_rev: int,
         channels: int,
-        channel: int,
         tacho_channel: int | None,
-        cutter: StreamCutter,
+        cutter: ChannelCutter,
         speed_rpm: float | None = None,
         speed: SpeedEstimator | None = None,
         load: tuple[int, StreamCutter] | None = None,
@@ -213,7 +218,7 @@ class StreamSource:
         self._open = open_stream
         self._spr = samples_per_rev
         self._frames = Interleaved(channels)
-        self._channel = channel
+        self._channel = cutter.channels[0].column
         self._tacho = tacho_channel
         self._cutter = cutter
         self._speed = speed_rpm
@@ -254,7 +259,7 @@ class StreamSource:
                 tacho = None if self._tacho is None else frames[:, self._tacho]
                 if self._estimator is not None:
                     self._estimator.push(frames[:, self._channel])
-                cut = self._cutter.push(frames[:, self._channel], tacho)
+                cut = self._cutter.push(frames, tacho)
                 yield from self._emit(cut, self._load_push(frames, tacho))
             yield from self._emit(self._cutter.finish(), self._load_finish())
         finally:
@@ -284,30 +289,37 @@ class StreamSource:
         return np.asarray(self._load[1].finish().rows.mean(axis=1))
 
     def _emit(
-        self, cut: Cut, loads: NDArray[np.float64] | None = None
+        self, cut: ChannelCut, loads: NDArray[np.float64] | None = None
     ) -> Iterator[RevolutionBlock]:
-        rows, speeds = cut.rows, cut.speeds_rpm
-        if loads is not None and loads.shape != (rows.shape[0],):
+        if loads is not None and loads.shape != (len(cut),):
             raise SourceError(  # the same boundaries on both channels: a bug if not
                 f"{self.name}: the load channel gave {loads.size} revolutions, the "
-                f"vibration {rows.shape[0]}"
+                f"vibration {len(cut)}"
             )
-        finite = np.isfinite(rows).all(axis=1)
+        finite = cut.finite()  # a revolution is left out on every channel together
         if loads is not None:
             finite &= np.isfinite(loads)
         if not finite.all():
             self.non_finite += int((~finite).sum())
-            rows = rows[finite]
-            speeds = None if speeds is None else speeds[finite]
+            cut = cut.select(finite)
             loads = None if loads is None else loads[finite]
-        for first in range(0, rows.shape[0], MAX_BLOCK):
-            part = rows[first : first + MAX_BLOCK]
-            speed = self._speed if speeds is None else speeds[first : first + MAX_BLOCK]
+        for first in range(0, len(cut), MAX_BLOCK):
+            part = cut.select(slice(first, first + MAX_BLOCK))
+            speeds = part.cut.speeds_rpm
+            speed = self._speed if speeds is None else speeds
             if speeds is None and self._estimator is not None and self._estimator.latest:
                 speed = self._estimator.latest
             load = None if loads is None else loads[first : first + MAX_BLOCK]
-            self.revolutions += part.shape[0]
-            yield RevolutionBlock(part, self._pacer.stamp(part.shape[0]), speed, load)
+            rows = part.cut.rows
+            self.revolutions += rows.shape[0]
+            yield RevolutionBlock(
+                rows,
+                self._pacer.stamp(rows.shape[0]),
+                speed,
+                load,
+                channel=self._cutter.channels[0].name,
+                more_channels=part.more,
+            )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -317,7 +329,19 @@ class StdinOptions:
     channels: int = field(
         default=1, metadata=bounds(minimum=1, help="interleaved float32 channels per frame")
     )
-    channel: int = field(default=0, metadata=bounds(minimum=0, help="0-based vibration channel"))
+    channel: int | tuple[int, ...] = field(
+        default=0,
+        metadata=bounds(
+            minimum=0,
+            help="0-based vibration channel, or a list of them (several sensors: ch0, ch2, ...)",
+        ),
+    )
+    vibration_channels: tuple[Any, ...] | None = field(
+        default=None,
+        metadata=bounds(
+            help="several sensors with names: a list of {name: ID, column: N} (not with channel)"
+        ),
+    )
     tacho_channel: int | None = field(
         default=None,
         metadata=bounds(
@@ -345,13 +369,19 @@ class StdinOptions:
         ),
     )
 
+    def vibration(self) -> tuple[VibrationChannel, ...]:
+        """The vibration channels, their ids and columns (`gearwatch.agent.channels`)."""
+        return vibration_channels(
+            self.channel,
+            self.vibration_channels,
+            inputs=self.channels,
+            taken={"tacho_channel": self.tacho_channel},
+        )
+
     def __post_init__(self) -> None:
-        if self.channel >= self.channels:
-            raise OptionError("channel", f"a channel below channels ({self.channels})")
         if self.tacho_channel is not None and self.tacho_channel >= self.channels:
             raise OptionError("tacho_channel", f"a channel below channels ({self.channels})")
-        if self.tacho_channel is not None and self.tacho_channel == self.channel:
-            raise OptionError("tacho_channel", "another channel than the vibration's")
+        vibration = [c.column for c in self.vibration()]
         if self.tacho_level is not None and self.tacho_channel is None:
             raise OptionError("tacho_level", "no value without a tacho_channel")
         if self.mesh_teeth is not None and self.tacho_channel is not None:
@@ -359,7 +389,7 @@ class StdinOptions:
         if self.load_channel is not None:
             if self.load_channel >= self.channels:
                 raise OptionError("load_channel", f"a channel below channels ({self.channels})")
-            if self.load_channel in (self.channel, self.tacho_channel):
+            if self.load_channel in (*vibration, self.tacho_channel):
                 raise OptionError(
                     "load_channel", "another channel than the vibration's and tacho's"
                 )
@@ -418,15 +448,14 @@ def make_speed_estimator(options: StdinOptions, context: SourceContext) -> Speed
 def _stream_source(
     name: str, open_stream: Callable[[], ByteStream], options: StdinOptions, context: SourceContext
 ) -> Source:
-    cutter, speed = make_cutter(options, context)
+    speed = make_cutter(options, context)[1]
     return StreamSource(
         name,
         open_stream,
         samples_per_rev=context.framing.samples_per_rev,
         channels=options.channels,
-        channel=options.channel,
         tacho_channel=options.tacho_channel,
-        cutter=cutter,
+        cutter=ChannelCutter(options.vibration(), lambda: make_cutter(options, context)[0]),
         speed_rpm=speed,
         speed=make_speed_estimator(options, context),
         load=None

@@ -310,19 +310,8 @@ class StreamClient:
     def _produce(self, blocks: Iterable[RevolutionBlock]) -> None:
         try:
             for block in blocks:
-                if block.lost_before and not self._buffer.put_lost(
-                    block.lost_before, self._stopping
-                ):
+                if not self._put_block(block):
                     return
-                raw = np.ascontiguousarray(block.samples, dtype="<f4")
-                stamps = np.rint(np.asarray(block.timestamps) * 1e9).astype(np.int64)
-                states = zip(block.speeds(), block.loads(), strict=True)
-                for row, stamp, (speed, load) in zip(raw, stamps, states, strict=True):
-                    record = encode_revolution(
-                        row.tobytes(), row.shape[0], int(stamp), speed, load=load
-                    )
-                    if not self._buffer.put(record, self._stopping):
-                        return
                 if self._stopping.is_set():
                     return
         except Exception as exc:
@@ -330,6 +319,31 @@ class StreamClient:
             self._source_error = exc
         finally:
             self._buffer.finish_source()
+
+    def _put_block(self, block: RevolutionBlock) -> bool:
+        """Buffer a block, one record per channel per revolution; False if stopped meanwhile.
+
+        A revolution's channels take consecutive numbers (``channel`` first,
+        `RevolutionBlock.channel_rows`); revolutions lost in acquisition are lost
+        on every channel, so they take as many numbers.
+        """
+        channels = [
+            (name, np.ascontiguousarray(rows, dtype="<f4")) for name, rows in block.channel_rows()
+        ]
+        if block.lost_before and not self._buffer.put_lost(
+            block.lost_before * len(channels), self._stopping
+        ):
+            return False
+        stamps = np.rint(np.asarray(block.timestamps) * 1e9).astype(np.int64)
+        states = zip(block.speeds(), block.loads(), strict=True)
+        for i, (stamp, (speed, load)) in enumerate(zip(stamps, states, strict=True)):
+            for name, raw in channels:
+                record = encode_revolution(
+                    raw[i].tobytes(), raw.shape[1], int(stamp), speed, load=load, channel=name
+                )
+                if not self._buffer.put(record, self._stopping):
+                    return False
+        return True
 
     def _done(self) -> bool:
         return self._buffer.finished or self._source_error is not None or self._aborting.is_set()

@@ -64,6 +64,7 @@ from gearwatch.server.audit import (
     resolve_history,
 )
 from gearwatch.server.baseline import Baseline, BaselineError, decode_baseline
+from gearwatch.server.frames import split_channel_key
 from gearwatch.server.store import SqliteStateStore, StoreError, StoreLockedError
 from gearwatch.v1 import ingest_pb2, ingest_pb2_grpc
 
@@ -285,6 +286,18 @@ def _local_identity() -> str:
     return f"{getpass.getuser()}@{socket.gethostname()} (gearwatch relearn --state)"
 
 
+def _forget_every_channel(store: SqliteStateStore, asset: str) -> bool:
+    """Forget the state of every channel of ``asset``; whether it had any.
+
+    The other channels' rows (``ASSET#CHANNEL``) go first and the asset's own
+    row, which carries its position, last, as the server's relearn does.
+    """
+    channels = [k for k in store.assets() if k != asset and split_channel_key(k)[0] == asset]
+    for key in channels:
+        store.forget_state(key)
+    return store.forget_state(asset) or bool(channels)
+
+
 def _relearn_stopped(args: argparse.Namespace) -> int:
     """Forget the asset in the state file under its lock, recorded in the audit file beside it."""
     try:
@@ -304,7 +317,7 @@ def _relearn_stopped(args: argparse.Namespace) -> int:
                 record = audit.begin(
                     args.asset, Action.RELEARN, _local_identity(), status_view.snapshots(row)
                 )
-                forgotten = store.forget_state(args.asset)
+                forgotten = _forget_every_channel(store, args.asset)
                 audit.finish(record, Outcome.DONE, "state file of a stopped server")
             if not forgotten:
                 return _no_asset("relearn", str(args.state), args.asset)

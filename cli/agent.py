@@ -11,6 +11,12 @@ Everything can come from a YAML file (``--config``, see
 Sources: simulator, file, tacho, stdin, pipe, soundcard, and those of installed plugins
 (``gearwatch plugins`` lists them; docs/acquisition.md gives command lines).
 
+Several sensors per asset: ``--channel 0,2`` (channels ``ch0``, ``ch2``) or
+``--vibration-channels drive_end=0,nde=2`` cut every listed channel at the same
+revolution boundaries and send one frame per channel per revolution, numbered
+consecutively; the server runs a pipeline per channel and labels its series
+``channel``. A single ``--channel C`` is the asset's default channel, as before.
+
 Logging: INFO by default (``--log-level`` changes it; ``gearwatch --log-level
 DEBUG agent`` also works): a line on connect (server, assets, the server's
 committed position), on reconnect after an outage (downtime, revolutions
@@ -113,6 +119,26 @@ def _period(text: str | None) -> str | float | None:
         return text  # the source's schema names the key and what it expects
 
 
+def _channel_columns(text: str) -> int | list[int]:
+    """``--channel``: one column (the default channel), or ``0,2,3`` (channels ch0, ch2, ch3)."""
+    try:
+        columns = [int(part) for part in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError("expected C or a list C,C,... of columns") from None
+    return columns[0] if "," not in text else columns
+
+
+def _named_channels(text: str) -> list[dict[str, Any]]:
+    """``--vibration-channels drive_end=0,nde=2``: named channels and their columns."""
+    out = []
+    for part in text.split(","):
+        name, sep, column = part.partition("=")
+        if not sep or not name or not column.strip().isdigit():
+            raise argparse.ArgumentTypeError(f"expected NAME=COLUMN,..., got {part!r}")
+        out.append({"name": name.strip(), "column": int(column)})
+    return out
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The agent's options, shared by ``gearwatch-agent`` and ``gearwatch agent``."""
     parser.add_argument("files", nargs="*", type=Path, metavar="FILE", help="recordings to send")
@@ -130,7 +156,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     framing.add_argument("--fs", type=float, metavar="HZ", help="sampling rate of the files")
     framing.add_argument("--rpm", type=float, metavar="RPM", help="constant shaft speed")
     files = parser.add_argument_group("file, tacho, stdin and pipe sources")
-    files.add_argument("--channel", type=int, metavar="C", help="0-based vibration channel")
+    files.add_argument(
+        "--channel",
+        type=_channel_columns,
+        metavar="C[,C...]",
+        help="0-based vibration channel; stdin, pipe, soundcard: a list for several sensors "
+        "(0,2: channels ch0 and ch2, one frame each per revolution)",
+    )
+    files.add_argument(
+        "--vibration-channels",
+        type=_named_channels,
+        metavar="NAME=C,...",
+        help="stdin, pipe, soundcard: several sensors with names (drive_end=0,nde=2), each "
+        "cut at the same revolutions and labelled channel=NAME on the server",
+    )
     files.add_argument("--tacho-channel", type=int, metavar="C", help="0-based pulse channel")
     files.add_argument(
         "--channels", type=int, metavar="N", help="stdin, pipe: interleaved float32 channels (1)"
@@ -234,6 +273,7 @@ def _overrides(args: argparse.Namespace, base: Any) -> dict[str, Any]:
         "framing.fs": args.fs,
         "framing.rpm": args.rpm,
         "source.channel": args.channel,
+        "source.vibration_channels": args.vibration_channels,
         "source.tacho_channel": args.tacho_channel,
         "source.channels": args.channels,
         "source.load_channel": args.load_channel,

@@ -203,14 +203,20 @@ def _inspect(args: argparse.Namespace) -> int:
 
 
 def _report(records: list[dict[str, Any]], written: list[Path]) -> None:
-    summary = next((r for r in records if r.get("type") == "summary"), {})
-    flags = sum(1 for r in records if r.get("type") == "flag")
-    print(
-        f"{summary.get('asset', '?')}: {flags} flagged records kept "
-        f"({summary.get('flagged', 0)} flagged revolutions seen, "
-        f"{summary.get('rate_limited', 0)} not captured by the rate limit, "
-        f"{summary.get('evicted', 0)} evicted from the ring)"
-    )
+    """One line per channel the server holds for the asset (one line for one channel)."""
+    summaries = [r for r in records if r.get("type") == "summary"] or [{}]
+    for summary in summaries:
+        channel = summary.get("channel") or ""
+        flags = sum(
+            1 for r in records if r.get("type") == "flag" and (r.get("channel") or "") == channel
+        )
+        where = f" channel {channel}" if channel else ""
+        print(
+            f"{summary.get('asset', '?')}{where}: {flags} flagged records kept "
+            f"({summary.get('flagged', 0)} flagged revolutions seen, "
+            f"{summary.get('rate_limited', 0)} not captured by the rate limit, "
+            f"{summary.get('evicted', 0)} evicted from the ring)"
+        )
     for path in written:
         print(f"  {path}")
     if not any(p.name == "tsa.png" for p in written):

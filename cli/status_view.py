@@ -15,6 +15,13 @@ From a state file the rows come from each asset's typed record
 (`gearwatch.server.state.AssetState`): progress is the detector's learned count
 over the pipeline's ``learn_revolutions``; S_d and C_dd are the latest results
 of a monitoring detector (a learning one, or one just re-learnt, has none).
+
+*Channels.* An asset of several vibration channels has a row per channel in
+the state file (``ASSET#CHANNEL``, `gearwatch.server.frames.channel_key`);
+they are one asset here: its detectors are the default channel's, then each
+channel's with its ``channel`` (shown ``[CHANNEL]`` in the table), and its
+revolutions the most any of its channels applied (every channel is cut at the
+same revolutions, so that is the asset's revolution count).
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from typing import Any, TextIO
 
 from gearwatch.plugins.detector import Phase
 from gearwatch.server.audit import DetectorSnapshot, HistoryEntry
+from gearwatch.server.frames import split_channel_key
 from gearwatch.server.state import SlotState
 from gearwatch.server.store import AssetRecord
 from gearwatch.v1 import ingest_pb2
@@ -59,6 +67,8 @@ class DetectorRow:
     learned: int | None
     threshold: float | None
     cdd: int | None
+    channel: str = ""
+    """The vibration channel whose pipeline the detector is of ("" for the default one)."""
 
 
 @dataclass(frozen=True)
@@ -73,6 +83,8 @@ class AssetRow:
     committed_sequence: int | None
     revolutions: int
     detectors: tuple[DetectorRow, ...] | None
+    channels: tuple[str, ...] = ()
+    """The asset's vibration channels besides its default one, sorted."""
 
 
 def _finite(value: Any) -> float | None:
@@ -97,15 +109,17 @@ def from_reply(reply: ingest_pb2.StatusResponse) -> list[AssetRow]:
                     learned=None,
                     threshold=_finite(d.threshold),
                     cdd=d.cdd if d.phase != "learning" else None,
+                    channel=d.channel,
                 )
                 for d in a.detectors
             ),
+            channels=tuple(sorted({d.channel for d in a.detectors} - {""})),
         )
         for a in reply.assets
     ]
 
 
-def _stored_detector(slot: SlotState, learn: int) -> DetectorRow:
+def _stored_detector(slot: SlotState, learn: int, channel: str) -> DetectorRow:
     if slot.phase is Phase.MONITORING:
         latest = slot.latest
         return DetectorRow(
@@ -115,35 +129,67 @@ def _stored_detector(slot: SlotState, learn: int) -> DetectorRow:
             slot.learned,
             None if latest is None else _finite(latest.threshold),
             None if latest is None else latest.cdd,
+            channel,
         )
     progress = min(slot.learned / learn, 1.0)
-    return DetectorRow(slot.name, slot.phase.value, progress, slot.learned, None, None)
+    return DetectorRow(slot.name, slot.phase.value, progress, slot.learned, None, None, channel)
+
+
+def _stored_detectors(record: AssetRecord, channel: str) -> tuple[DetectorRow, ...] | None:
+    """A row's detectors (None: its baseline was forgotten)."""
+    state = record.state
+    if state is None:
+        return None
+    return tuple(_stored_detector(s, state.learn_revolutions, channel) for s in state.slots)
 
 
 def from_records(records: Iterable[AssetRecord]) -> list[AssetRow]:
-    """Rows from the records of a state file (a stopped server)."""
-    rows = []
+    """Rows from the records of a state file (a stopped server), its channels' rows grouped."""
+    by_asset: dict[str, dict[str, AssetRecord]] = {}
     for record in records:
-        state = record.state
-        detectors: tuple[DetectorRow, ...] | None = None
-        if state is not None:
-            detectors = tuple(_stored_detector(s, state.learn_revolutions) for s in state.slots)
-        rows.append(AssetRow(record.asset, record.last_sequence, record.revolutions, detectors))
-    return sorted(rows, key=lambda r: r.asset)
+        asset, channel = split_channel_key(record.asset)
+        by_asset.setdefault(asset, {})[channel] = record
+    return [_grouped(asset, by_asset[asset]) for asset in sorted(by_asset)]
+
+
+def _grouped(asset: str, rows: dict[str, AssetRecord]) -> AssetRow:
+    """One asset from its own row ("") and its channels' rows."""
+    own = rows.get("")
+    channels = tuple(sorted(c for c in rows if c))
+    if not channels:
+        assert own is not None
+        return AssetRow(asset, own.last_sequence, own.revolutions, _stored_detectors(own, ""))
+    parts = [_stored_detectors(rows[c], c) for c in ("", *channels) if c in rows]
+    # A channel whose baseline was forgotten shows no detectors; the asset shows
+    # "no baseline" only when none of its rows has one.
+    known = [d for part in parts if part is not None for d in part]
+    committed = [r.last_sequence for r in rows.values() if r.last_sequence is not None]
+    return AssetRow(
+        asset,
+        committed_sequence=max(committed) if committed else None,
+        revolutions=max(r.revolutions for r in rows.values()),
+        detectors=tuple(known) if any(p is not None for p in parts) else None,
+        channels=channels,
+    )
 
 
 def _detector_text(d: DetectorRow) -> str:
+    name = f"[{d.channel}] {d.name}" if d.channel else d.name
     if d.phase == "learning":
         if d.learning_progress is None:
-            return f"{d.name} learning ({d.learned} learned)"
-        return f"{d.name} learning {100 * d.learning_progress:.0f} %"
+            return f"{name} learning ({d.learned} learned)"
+        return f"{name} learning {100 * d.learning_progress:.0f} %"
     s_d = "?" if d.threshold is None else f"{d.threshold:.4g}"
     cdd = "?" if d.cdd is None else str(d.cdd)
-    return f"{d.name} S_d={s_d} C_dd={cdd} ({d.phase})"
+    return f"{name} S_d={s_d} C_dd={cdd} ({d.phase})"
 
 
 def print_table(rows: Iterable[AssetRow], out: TextIO) -> None:
-    """One line per asset: committed sequence, life revolutions, then each detector."""
+    """One line per asset: committed sequence, life revolutions, then each detector.
+
+    An asset of several channels shows its channels after its id and each
+    channel's detectors marked ``[CHANNEL]``.
+    """
     print(f"{'asset':<16} {'committed':>10} {'revolutions':>12}  detectors", file=out)
     for row in rows:
         committed = "-" if row.committed_sequence is None else str(row.committed_sequence)
@@ -151,7 +197,8 @@ def print_table(rows: Iterable[AssetRow], out: TextIO) -> None:
             detectors = "(no baseline: learns anew)"
         else:
             detectors = ", ".join(_detector_text(d) for d in row.detectors)
-        print(f"{row.asset:<16} {committed:>10} {row.revolutions:>12}  {detectors}", file=out)
+        name = f"{row.asset} ({', '.join(row.channels)})" if row.channels else row.asset
+        print(f"{name:<16} {committed:>10} {row.revolutions:>12}  {detectors}", file=out)
 
 
 def print_json(rows: Iterable[AssetRow], out: TextIO) -> None:

@@ -39,7 +39,11 @@ source:
 #   type: stdin           # or `pipe`, with path: a named pipe to read or a UNIX socket
 #   path: /run/gearwatch/daq.fifo   # (pipe only)
 #   channels: 2           # values per sampling instant
-#   channel: 0            # 0-based vibration channel
+#   channel: 0            # 0-based vibration channel; a list ([0, 3]) for several
+#                         # sensors of the asset (channels ch0, ch3), or name them:
+#   vibration_channels:   # (instead of channel) one frame each per revolution, all cut
+#     - {name: drive_end, column: 0}   # at the same boundaries; the server runs a
+#     - {name: nde, column: 3}         # pipeline per channel (label channel="nde")
 #   load_channel: 2       # 0-based load channel: each revolution's mean is sent as its load
 #   tacho_channel: 1      # 0-based pulse channel (needs framing.fs); omit for encoder-
 #                         # clocked samples (every samples_per_rev one revolution)

@@ -197,7 +197,20 @@ def _describe(record: Record) -> str:
     if sequence is not None:
         where += f" (sequence {sequence})"
     score, threshold = _number(record.get("score")), _number(record.get("threshold"))
-    return f"{record['detector']} flagged {where}: score {score:.4g}, S_d {threshold:.4g}"
+    return f"{_detector_name(record)} flagged {where}: score {score:.4g}, S_d {threshold:.4g}"
+
+
+def _detector_name(record: Record) -> str:
+    """The detector's name, with its channel for an asset of several (``fm4 on nde``)."""
+    channel = record.get("channel")
+    return f"{record.get('detector')} on {channel}" if channel else str(record.get("detector"))
+
+
+def _same_pipeline(a: Record, b: Record) -> bool:
+    """Whether two records are of one detector of one channel."""
+    return a.get("detector") == b.get("detector") and (a.get("channel") or "") == (
+        b.get("channel") or ""
+    )
 
 
 def _indicator_lines(evidence: Mapping[str, Any]) -> list[str]:
@@ -343,14 +356,14 @@ def _trend_panel(ax: Any, trend: Record, flags: Sequence[Record]) -> None:
         ax.axvspan(x[learning].min(), x[learning].max(), color="0.92", zorder=0)
     ax.step(x, threshold, where="post", color="r", lw=1, label="S_d")
     ax.plot(x[cdd], score[cdd], "o", ms=3, color="r", label="C_dd = 1")
-    kept = [f for f in flags if f.get("detector") == trend.get("detector")]
+    kept = [f for f in flags if _same_pipeline(f, trend)]
     if kept:
         xs = [f["revolution"] for f in kept]
         ax.plot(xs, [_number(f.get("score")) for f in kept], "kx", ms=6, label="kept record")
     finite = score[np.isfinite(score) & (score > 0)]
     if finite.size and finite.max() / max(finite.min(), 1e-300) > 100:
         ax.set_yscale("log")
-    ax.set_ylabel(str(trend.get("detector")))
+    ax.set_ylabel(_detector_name(trend))
     ax.legend(loc="upper left", fontsize="x-small", ncol=5)
 
 
@@ -365,7 +378,7 @@ def _extras_panel(ax: Any, trend: Record) -> None:
             ax.plot(x, values / reference, ".-", ms=2, lw=0.6, label=name)
     ax.axhline(1.0, color="0.4", lw=0.8)
     ax.set_yscale("log")
-    ax.set_ylabel(f"{trend.get('detector')}:\nvalue / learning median", fontsize="small")
+    ax.set_ylabel(f"{_detector_name(trend)}:\nvalue / learning median", fontsize="small")
     ax.legend(loc="upper left", fontsize="x-small", ncol=4)
 
 
@@ -378,15 +391,16 @@ def _plot_trends(
     marked: int | None = None,
 ) -> Any:
     """Each detector's score against S_d over revolutions, and its extras; returns the figure."""
-    known = {t.get("detector") for t in trends}
-    loose = sorted({str(f["detector"]) for f in flags} - {str(k) for k in known})
+    known = {(str(t.get("detector")), t.get("channel") or "") for t in trends}
+    loose = sorted({(str(f["detector"]), f.get("channel") or "") for f in flags} - known)
     panels: list[tuple[str, Record]] = []
     for trend in trends:
         panels.append(("score", trend))
         if trend.get("extras"):
             panels.append(("extras", trend))
-    for name in loose:  # a detector with records but no trend: its records alone
-        panels.append(("score", {"detector": name, "revolution": [], "score": [], "threshold": []}))
+    for name, channel in loose:  # a detector with records but no trend: its records alone
+        empty: dict[str, Any] = {"revolution": [], "score": [], "threshold": []}
+        panels.append(("score", {"detector": name, "channel": channel, **empty}))
     size = (12, 1.0 + 2.3 * len(panels))
     fig, axes = plt.subplots(len(panels), 1, figsize=size, sharex=True, squeeze=False)
     for ax, (kind, trend) in zip(axes[:, 0], panels, strict=True):

@@ -176,6 +176,7 @@ class ServerApp:
                     hello_timeout=grpc_config.hello_timeout_seconds,
                     admission=self.config.admission,
                     signals=ForgettingSignals(metrics, self.ingest.forget_uncommitted),
+                    max_channels=self.config.asset_budget.max_channels,
                 )
             except OSError as exc:  # gRPC's text says neither the port's use nor why
                 raise cannot_listen(grpc_config.listen, "gRPC", exc) from exc

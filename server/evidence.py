@@ -12,7 +12,11 @@ read the plots).
 Everything here is in memory only: a restart starts with an empty ring,
 nothing of it goes to the state file, and a commit never waits on it.
 
-The budget, per asset:
+The budget, per asset (per channel for an asset of several vibration
+channels: each channel's pipeline is kept under its key
+`gearwatch.server.frames.channel_key`, its records name the asset by its own
+id and the channel apart, and `EvidenceStore.records_of` holds an asset's
+response to one ring's byte budget):
 
 * at most `MAX_RECORDS` = 32 flagged records and `MAX_BYTES` = 4 MiB of their
   encoded JSON together; a new record first evicts the oldest until both
@@ -64,6 +68,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gearwatch.plugins.detector import DetectorResults, Phase
+from gearwatch.server.frames import split_channel_key
 from gearwatch.server.pipeline import AssetPipeline, DetectorSlot, Scored
 
 __all__ = [
@@ -244,7 +249,7 @@ class _Trend:
         v = self.values[: self.size].astype(np.float64)
         return {
             "type": "trend",
-            "asset": asset,
+            **_identity(asset),
             "detector": detector,
             "plugin": self.plugin,
             "every": self.every,
@@ -255,6 +260,24 @@ class _Trend:
             "learning": _array(v[:, 3] > 0),
             "extras": {name: _array(v[:, 4 + k]) for k, name in enumerate(self.extras)},
         }
+
+
+def _identity(key: str) -> dict[str, str]:
+    """The ``asset`` and ``channel`` fields of a record kept under ``key``.
+
+    The store is keyed per pipeline (`gearwatch.server.frames.channel_key`:
+    ``ASSET#CHANNEL`` for a non-default channel), but a record names the asset
+    by its own id, as operators and ``gearwatch inspect`` know it, and the
+    channel apart ("" for the default one), as the metrics do.
+    """
+    asset, channel = split_channel_key(key)
+    return {"asset": asset, "channel": channel}
+
+
+def _sequence_of(record: bytes) -> int:
+    """A flag record's sequence number, for ordering the channels' records (-1 if unknown)."""
+    sequence = json.loads(record).get("sequence")
+    return -1 if sequence is None else int(sequence)
 
 
 def _extra(results: DetectorResults, name: str, row: int) -> float:
@@ -385,12 +408,54 @@ class EvidenceStore:
 
     def records(self, asset: str) -> list[bytes]:
         """The ``Evidence`` response of ``asset``: summary, flagged records oldest first, trends."""
+        return self.records_of([asset])
+
+    def records_of(self, keys: Sequence[str]) -> list[bytes]:
+        """The ``Evidence`` response of an asset's channels (their keys, default one first).
+
+        One summary per channel, then the flagged records of every channel
+        oldest first (by sequence number), then every channel's trends. Each
+        channel keeps its own ring within the budget, so a 16-channel asset
+        could hold 16 times `MAX_BYTES`: the response keeps the newest flagged
+        records of all channels together within one ``max_bytes``, so it stays
+        about 4.5 MiB plus the trends (≈ 28 KiB per channel and detector),
+        within the 16 MiB message limit; each summary's ``records`` says how
+        many its ring holds, and ``sent`` how many of them this response has.
+        """
         with self._lock:
-            kept = self._assets.get(asset) or _AssetEvidence()
-            flags = list(kept.ring)
-            summary = self._summary(asset, kept)
-            trends = [t.record(asset, name) for name, t in kept.trends.items()]
-        return [encode_record(summary), *flags, *(encode_record(t) for t in trends)]
+            kept = [(key, self._assets.get(key) or _AssetEvidence()) for key in keys]
+            summaries = [self._summary(key, k) for key, k in kept]
+            rings = [list(k.ring) for _, k in kept]
+            trends = [t.record(key, name) for key, k in kept for name, t in k.trends.items()]
+        flags, sent = self._within_budget(rings)
+        for summary, count in zip(summaries, sent, strict=True):
+            summary["sent"] = count
+        return [
+            *(encode_record(s) for s in summaries),
+            *flags,
+            *(encode_record(t) for t in trends),
+        ]
+
+    def _within_budget(self, rings: Sequence[Sequence[bytes]]) -> tuple[list[bytes], list[int]]:
+        """The channels' flagged records, oldest first, newest kept within ``max_bytes``."""
+        if len(rings) == 1:
+            return list(rings[0]), [len(rings[0])]
+        tagged = [
+            (_sequence_of(record), channel, index, record)
+            for channel, ring in enumerate(rings)
+            for index, record in enumerate(ring)
+        ]
+        tagged.sort(key=lambda t: (t[0], t[1], t[2]))
+        kept: list[tuple[int, bytes]] = []
+        size = 0
+        for _, channel, _, record in reversed(tagged):
+            if size + len(record) > self.max_bytes:
+                break
+            kept.append((channel, record))
+            size += len(record)
+        kept.reverse()
+        sent = [sum(1 for c, _ in kept if c == channel) for channel in range(len(rings))]
+        return [record for _, record in kept], sent
 
     # -- the steps ---------------------------------------------------------------------------
 
@@ -441,7 +506,7 @@ class EvidenceStore:
         severity = None if results.severity is None else _finite(results.severity[row])
         header: dict[str, Any] = {
             "type": "flag",
-            "asset": asset,
+            **_identity(asset),
             "detector": s.detector,
             "plugin": None if slot is None else slot.plugin,
             "revolution": life,
@@ -491,7 +556,7 @@ class EvidenceStore:
         c = kept.counts
         return {
             "type": "summary",
-            "asset": asset,
+            **_identity(asset),
             "in_memory": True,
             "records": len(kept.ring),
             "bytes": kept.size,

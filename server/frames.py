@@ -291,6 +291,15 @@ class FrameSink(Protocol):
         """
         ...
 
+    def channels(self, asset: str) -> Collection[str]:
+        """The channels ``asset`` already has on this server ("" once its default one has a frame).
+
+        The stream's `StreamValidator` counts the channels a stream adds
+        against these, so a frame of one channel too many is rejected frame by
+        frame (``TOO_MANY_CHANNELS``) and the rest of the batch goes on.
+        """
+        ...
+
     def apply(self, asset: str, frames: Sequence[ValidFrame]) -> int:
         """Run the detectors on ``frames`` and commit state and last sequence in one transaction.
 

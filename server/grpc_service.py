@@ -38,6 +38,7 @@ from gearwatch.server.admin_service import AdminHandler, AdminServicer, admin_rp
 from gearwatch.server.auth import AuthInterceptor
 from gearwatch.server.config import AdmissionConfig
 from gearwatch.server.frames import (
+    DEFAULT_MAX_CHANNELS,
     PROTOCOL_VERSION,
     FrameSink,
     HelloInfo,
@@ -207,6 +208,10 @@ class IngestServicer:
     identity_of : callable or None
         The authenticated identity of a call (`AuthInterceptor.identity_of`),
         for the per-identity asset cap; None: no identities.
+    max_channels : int
+        Vibration channels an asset may have (``asset_budget.max_channels``):
+        each stream's validator rejects a frame of one more, frame by frame,
+        counting the channels the sink already holds (`FrameSink.channels`).
     """
 
     def __init__(
@@ -219,8 +224,12 @@ class IngestServicer:
         hello_timeout: float = DEFAULT_HELLO_TIMEOUT_SECONDS,
         admission: StreamAdmission | None = None,
         identity_of: Callable[[grpc.ServicerContext], str | None] | None = None,
+        max_channels: int = DEFAULT_MAX_CHANNELS,
     ) -> None:
+        if max_channels < 1:
+            raise ValueError(f"max_channels must be at least 1, got {max_channels}")
         self._sink = sink
+        self._max_channels = max_channels
         self._hello_timeout = hello_timeout
         workers = max_concurrent_batches or max(4, 2 * (os.cpu_count() or 1))
         self._working = threading.BoundedSemaphore(workers)
@@ -313,7 +322,13 @@ class IngestServicer:
             sorted(committed),
             refused,
         )
-        validator = StreamValidator(hello.assets, committed, self._sink.samples_per_rev)
+        validator = StreamValidator(
+            hello.assets,
+            committed,
+            self._sink.samples_per_rev,
+            channels=self._sink.channels,
+            max_channels=self._max_channels,
+        )
         return _Stream(hello, committed, lease, validator, identity)
 
     def _welcome(self, stream: _Stream) -> ingest_pb2.ServerMessage:
@@ -472,6 +487,7 @@ def build_grpc_server(
     hello_timeout: float = DEFAULT_HELLO_TIMEOUT_SECONDS,
     admission: AdmissionConfig | None = None,
     signals: AdmissionSignals | None = None,
+    max_channels: int = DEFAULT_MAX_CHANNELS,
 ) -> tuple[grpc.Server, HealthServicer, int]:
     """Build the gRPC server with Ingest, Admin and health, bound to ``listen`` but not started.
 
@@ -505,6 +521,9 @@ def build_grpc_server(
         Where refused streams and per-asset connections are reported
         (``gearwatch.server.metrics.ServerMetrics``); an `AuthInterceptor`
         among ``interceptors`` reports its refusals there too.
+    max_channels : int
+        Vibration channels an asset may have (``asset_budget.max_channels``):
+        a frame of one more is rejected ``TOO_MANY_CHANNELS`` on its own.
 
     Returns
     -------
@@ -541,6 +560,7 @@ def build_grpc_server(
         hello_timeout=hello_timeout,
         admission=admitting,
         identity_of=auth[0].identity_of if auth else None,
+        max_channels=max_channels,
     )
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="gearwatch-grpc"),

@@ -675,7 +675,7 @@ class Ingest:
         served = self._served.peek(asset)
         if served is None:
             return None
-        return [r for unit in served.every_channel() for r in self._evidence.records(unit.key)]
+        return self._evidence.records_of([unit.key for unit in served.every_channel()])
 
     def status(self) -> list[AssetStatusData]:
         """A snapshot of every served asset, sorted by id."""
@@ -695,9 +695,10 @@ class Ingest:
                     for unit in a.every_channel()
                     for s in unit.pipeline.slots
                 )
-                rows.append(
-                    AssetStatusData(a.name, a.last_sequence, a.pipeline.revolutions, detectors)
-                )
+                # Every channel is cut at the same revolutions: the asset's count is the
+                # most any of its channels applied (its default one's without channels).
+                revolutions = max(unit.pipeline.revolutions for unit in a.every_channel())
+                rows.append(AssetStatusData(a.name, a.last_sequence, revolutions, detectors))
         return rows
 
 

@@ -77,6 +77,36 @@ class _SimulatorKeys:
     max_revolutions: int | None = field(
         default=None, metadata=bounds(minimum=1, help="stop after this many")
     )
+    channels: tuple[Any, ...] | None = field(
+        default=None,
+        metadata=bounds(
+            help="several accelerometers: a list of {name: ID, gain: G, spall_gain: S, "
+            "noise: N} (the transfer path of each; default: one sensor, the default channel)"
+        ),
+    )
+
+
+def _sensor_paths(items: tuple[Any, ...], context: SourceContext) -> tuple[Any, ...]:
+    """The simulator's `~gearwatch.agent.simulator.SensorPath` of each ``channels`` item."""
+    from gearwatch.agent.channels import CHANNEL_ID_RULE, MAX_CHANNELS, is_channel_id
+    from gearwatch.agent.simulator import SensorPath
+
+    keys = {"name", "gain", "spall_gain", "noise"}
+    if not items or len(items) > MAX_CHANNELS:
+        raise context.error("channels", f"1 to {MAX_CHANNELS} sensors")
+    paths = []
+    for i, item in enumerate(items):
+        if not isinstance(item, dict) or "name" not in item or not set(item) <= keys:
+            raise context.error("channels", f"item {i}: a mapping of name and {sorted(keys)}")
+        if not is_channel_id(item["name"]):
+            raise context.error("channels", f"item {i}: a name of {CHANNEL_ID_RULE}")
+        try:
+            paths.append(SensorPath(**item))
+        except (TypeError, ValueError) as exc:
+            raise context.error("channels", f"item {i}: {exc}") from None
+    if len({p.name for p in paths}) != len(paths):
+        raise context.error("channels", "sensors of different names")
+    return tuple(paths)
 
 
 def _simulator_schema() -> type[Any]:
@@ -116,8 +146,10 @@ def simulator_source(options: Any, context: SourceContext) -> Source:
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{context.origin}: source: simulator model: {exc}") from None
     per_day = options.revolutions_per_day
+    sensors = None if options.channels is None else _sensor_paths(options.channels, context)
     return SimulatorSource(
         GearboxSimulator(model, seed=options.seed),
+        sensors=sensors,
         samples_per_rev=framing.samples_per_rev,
         speed_rpm=rpm,
         revolutions_per_day=per_day if per_day is not None else rpm * 60.0 * 24.0,

@@ -32,6 +32,16 @@ groups:
             / ignoring (detector) group_left
           rate(gearwatch_revolutions_total[10m])
 
+      # Several vibration channels per asset (README, "Metrics"): every series
+      # above and below is per (asset, channel) for a non-default channel and
+      # carries its `channel` label; the default channel's series have none.
+      # The asset-level decision is this rule: an asset (per detector) is
+      # flagged when any of its channels' C_dd is 1 (the max over channels; for
+      # an asset of one channel, its C_dd). GearToothFault itself fires per
+      # (asset, channel, detector), so the page says which sensor sees the fault.
+      - record: asset_detector:gearwatch_cdd:max_over_channels
+        expr: max without (channel) (gearwatch_cdd)
+
       # Rejected frames per second, per asset and reason.
       - record: asset_reason:gearwatch_frames_rejected:rate5m
         expr: rate(gearwatch_frames_rejected_total[5m])
@@ -61,6 +71,10 @@ groups:
       # NAMES ARE THE DETECTOR INSTANCE NAMES of the server's pipeline: an
       # instance configured under another name (`name:` in the pipeline) pages
       # only once it is added to both matchers below.
+      # Per channel: an asset of several sensors pages once per faulty channel
+      # (the `channel` label, named in the summary), and the score and S_d of the
+      # description are that channel's (`channel=""` matches the default one's
+      # series, which have no channel label).
       - alert: GearToothFault
         expr: |
           asset_detector:gearwatch_revolutions_flagged:ratio_rate10m{detector=~"optimal_filter|gear_health"} >= 0.5
@@ -70,12 +84,12 @@ groups:
         labels:
           severity: page
         annotations:
-          summary: "Gear fault on {{ $labels.asset }}{{ with $labels.plant }} ({{ . }}){{ end }}: {{ $labels.detector }} C_dd = 1"
+          summary: "Gear fault on {{ $labels.asset }}{{ with $labels.plant }} ({{ . }}){{ end }}{{ with $labels.channel }} channel {{ . }}{{ end }}: {{ $labels.detector }} C_dd = 1"
           description: >-
-            Detector {{ $labels.detector }} on asset {{ $labels.asset }} has flagged
+            Detector {{ $labels.detector }} on asset {{ $labels.asset }}{{ with $labels.channel }} (channel {{ . }}){{ end }} has flagged
             {{ $value | humanizePercentage }} of the revolutions of the last 10 minutes.
-            Last revolution: score = {{ with printf "gearwatch_score{instance=%q,asset=%q,detector=%q}" $labels.instance $labels.asset $labels.detector | query }}{{ . | first | value | printf "%.4g" }}{{ else }}n/a{{ end }}
-            against S_d = {{ with printf "gearwatch_threshold{instance=%q,asset=%q,detector=%q}" $labels.instance $labels.asset $labels.detector | query }}{{ . | first | value | printf "%.4g" }}{{ else }}n/a{{ end }}.
+            Last revolution: score = {{ with printf "gearwatch_score{instance=%q,asset=%q,channel=%q,detector=%q}" $labels.instance $labels.asset $labels.channel $labels.detector | query }}{{ . | first | value | printf "%.4g" }}{{ else }}n/a{{ end }}
+            against S_d = {{ with printf "gearwatch_threshold{instance=%q,asset=%q,channel=%q,detector=%q}" $labels.instance $labels.asset $labels.channel $labels.detector | query }}{{ . | first | value | printf "%.4g" }}{{ else }}n/a{{ end }}.
           runbook: docs/deployment.md#geartoothfault
 
       # No revolution from an asset for 5 minutes. THE SILENCE TIME IS THE `5m`
@@ -89,11 +103,14 @@ groups:
       # `offset` part waits until the asset has been known for that long: a
       # newly added asset whose agent starts a minute later does not alert.
       # `for: 1m`: the silence is confirmed over several evaluations, not one.
+      # Summed over an asset's channels: one agent sends them all, so an asset
+      # is silent when none of its channels moved (its default channel's
+      # counter stays at 0 when only named channels are wired).
       - alert: GearwatchAgentSilent
         expr: |
-          increase(gearwatch_revolutions_total[5m]) == 0
+          sum without (channel) (increase(gearwatch_revolutions_total[5m])) == 0
           and
-          gearwatch_revolutions_total offset 5m
+          sum without (channel) (gearwatch_revolutions_total offset 5m)
         for: 1m
         labels:
           severity: warning
@@ -123,11 +140,21 @@ groups:
 
       # Learning not finished and not moving for 30 minutes, then 15 more:
       # the asset is not monitored at all until learning completes.
+      # The default channel of an asset wired with named channels only never
+      # learns (it never gets a frame): the `unless` leaves it out.
       - alert: GearwatchAssetStuckLearning
         expr: |
-          gearwatch_learning_progress_ratio < 1
-          and
-          changes(gearwatch_learning_progress_ratio[30m]) == 0
+          (
+            gearwatch_learning_progress_ratio < 1
+            and
+            changes(gearwatch_learning_progress_ratio[30m]) == 0
+          )
+          unless on (job, instance, asset, channel)
+          (
+            gearwatch_revolutions_total == 0
+            and on (job, instance, asset)
+            count by (job, instance, asset) (gearwatch_revolutions_total{channel!=""})
+          )
         for: 15m
         labels:
           severity: warning

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from gearwatch.agent.acquisition import UNKNOWN_LOSS, LiveSource, SampleRing
+from gearwatch.agent.channels import VibrationChannel
 from gearwatch.agent.disk_buffer import DiskBuffer
 from gearwatch.agent.sources import RevolutionBlock
 from gearwatch.agent.stream_framing import AngularCutter
@@ -71,7 +72,7 @@ def encoder_source(chunks: list[tuple[np.ndarray, int]], **options: object) -> L
         "test-device",
         device(chunks),
         samples_per_rev=SPR,
-        channel=0,
+        channels=(VibrationChannel("", 0),),
         tacho_channel=None,
         new_cutter=lambda: AngularCutter(SPR),
         revolution_frames=SPR,
@@ -163,7 +164,7 @@ def test_a_live_source_without_tacho_stamps_the_speed_estimated_from_the_mesh() 
         "test-device",
         device(chunks),
         samples_per_rev=256,
-        channel=0,
+        channels=(VibrationChannel("", 0),),
         tacho_channel=None,
         new_cutter=lambda: EdgeCutter(
             256, fs=FS, edges=SteadyEdges(fs=FS, rpm=1000.0, samples_per_rev=256), measured=False

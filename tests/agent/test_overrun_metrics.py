@@ -17,6 +17,7 @@ import pytest
 from prometheus_client import CollectorRegistry
 
 from gearwatch.agent.acquisition import LiveSource, Piece, SampleRing
+from gearwatch.agent.channels import VibrationChannel
 from gearwatch.agent.stream_framing import AngularCutter
 from gearwatch.agent.transport import StreamClient
 from gearwatch.server.app import ServerApp
@@ -82,7 +83,7 @@ def test_a_ring_overrun_is_counted_by_the_server_as_acquisition_overrun(
         "test-device",
         overflowing_device(seed, burst),
         samples_per_rev=SPR,
-        channel=0,
+        channels=(VibrationChannel("", 0),),
         tacho_channel=None,
         new_cutter=lambda: AngularCutter(SPR),
         revolution_frames=SPR,

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
+from gearwatch.agent.channels import ChannelCutter, VibrationChannel
 from gearwatch.agent.config import ConfigError, FramingConfig, SourceConfig
 from gearwatch.agent.source_plugins import build_source
 from gearwatch.agent.sources import RevolutionBlock, Source
@@ -56,9 +57,8 @@ def stream_source(data: bytes, channels: int = 1, channel: int = 0) -> tuple[Str
         lambda: trickle,
         samples_per_rev=SPR,
         channels=channels,
-        channel=channel,
         tacho_channel=None,
-        cutter=AngularCutter(SPR),
+        cutter=ChannelCutter((VibrationChannel("", channel),), lambda: AngularCutter(SPR)),
         speed_rpm=900.0,
     )
     return source, trickle

@@ -49,6 +49,9 @@ class FakeSink:
     def samples_per_rev(self, asset: str) -> int | None:
         return self.lengths.get(asset, SPR if self.committed.get(asset) is not None else None)
 
+    def channels(self, asset: str) -> frozenset[str]:
+        return frozenset()  # none held before a stream: the stream's own are counted
+
     def apply(self, asset: str, frames: Sequence[ValidFrame]) -> int:
         if self.pass_applies is not None and len(self.applied) >= self.pass_applies:
             self.blocked.set()

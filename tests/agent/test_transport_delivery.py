@@ -42,6 +42,9 @@ class Sink:
     def samples_per_rev(self, asset: str) -> int | None:
         return SPR if self.applied else None
 
+    def channels(self, asset: str) -> frozenset[str]:
+        return frozenset()  # none held before a stream: the stream's own are counted
+
     def apply(self, asset: str, frames: Sequence[ValidFrame]) -> int:
         with self.lock:
             last = self.committed.get(asset)

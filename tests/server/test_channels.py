@@ -189,3 +189,68 @@ def test_a_channel_past_the_cap_is_rejected_with_its_reason(root: Path) -> None:
             stream.close()
     with SqliteStateStore(root / "state.sqlite") as store:
         assert store.assets() == ["rig", "rig#a", "rig#b"]
+
+
+def test_one_channel_too_many_is_rejected_alone_and_the_rest_commits(root: Path) -> None:
+    """The servicer's validator knows the stored channels and the cap: the batch is not lost."""
+    with Server(_config(root, max_channels=2)) as server:
+        stream = server.stream()
+        try:
+            stream.hello("rig")
+            rng = np.random.default_rng(0)
+            assert not stream.batch(_frame(0, "a", _revolution(rng))).rejections
+        finally:
+            stream.close()
+    with Server(_config(root, max_channels=2)) as server:  # "a" now comes from the store
+        stream = server.stream()
+        try:
+            stream.hello("rig")
+            rng = np.random.default_rng(1)
+            ack = stream.batch(
+                _frame(1, "a", _revolution(rng)),
+                _frame(2, "b", _revolution(rng)),
+                _frame(3, "c", _revolution(rng)),
+                _frame(4, "a", _revolution(rng)),
+            )
+            assert [(r.sequence, r.channel) for r in ack.rejections] == [(3, "c")]
+            assert ingest_pb2.Rejection.Reason.Name(ack.rejections[0].reason) == (
+                "TOO_MANY_CHANNELS"
+            )
+            assert [(p.asset, p.committed_sequence) for p in ack.committed] == [("rig", 4)]
+            assert server.value("gearwatch_revolutions_total", asset="rig", channel="a") == 3
+            assert server.value("gearwatch_revolutions_total", asset="rig", channel="b") == 1
+        finally:
+            stream.close()
+
+
+# The faulty-channel bound, swept over seeds: with a spall of 40 on one channel of
+# 64 samples of unit-amplitude mesh and 0.1 noise, the faulty channel is flagged on
+# every revolution and the healthy one on at most FALSE_ALARMS of 20, whatever the
+# noise draw. The kurtosis threshold is learned from 32 revolutions, so a few
+# healthy revolutions above it are expected: 2 of 20 (10 %) is the stated bound.
+FALSE_ALARMS = 2
+
+
+@pytest.mark.parametrize("seed", range(0, 1000, 125))
+def test_the_faulty_channel_is_flagged_and_the_healthy_one_is_not_over_seeds(
+    root: Path, seed: int
+) -> None:
+    with Server(_config(root)) as server:
+        stream = server.stream()
+        try:
+            stream.hello("rig")
+            seq = _feed(stream, range(seed, seed + LEARN), 0, LEARN, spall=0.0)
+            _feed(stream, range(seed + 5000, seed + 5020), seq, 20, spall=40.0)
+        finally:
+            stream.close()
+        flagged = {
+            channel: server.value(
+                "gearwatch_revolutions_flagged_total",
+                asset="rig",
+                channel=channel,
+                detector=DETECTOR,
+            )
+            for channel in ("de", "nde")
+        }
+    assert flagged["nde"] == 20, (seed, flagged)
+    assert flagged["de"] is not None and flagged["de"] <= FALSE_ALARMS, (seed, flagged)

@@ -45,6 +45,9 @@ class FakeSink:
     def samples_per_rev(self, asset: str) -> int | None:
         return self.lengths.get(asset)
 
+    def channels(self, asset: str) -> frozenset[str]:
+        return frozenset()  # none held before a stream: the stream's own are counted
+
     def apply(self, asset: str, frames: Sequence[ValidFrame]) -> int:
         self.entered.set()
         if self.gate is not None:

@@ -60,6 +60,15 @@ def _exposed() -> tuple[Documented, set[str]]:
         "severity": 1.2,
     }
     board.restore("gearbox-01", {slot.name: latest}, [slot])
+    # A named channel of the same asset: its per-channel families carry `channel`.
+    board.ensure_asset(
+        "gearbox-01#nde",
+        [slot.name],
+        revolutions=10,
+        last_timestamp=1.7e9,
+        bins={slot.name: ["speed_rpm=[600,1200)"]},
+    )
+    board.restore("gearbox-01#nde", {slot.name: latest}, [slot])
     board.reject("gearbox-01", "bad_shape")
     board.drop("gearbox-01", "buffer_full")
     board.sensor_faults("gearbox-01", {next(iter(SensorFault)).value: 1})
