@@ -9,8 +9,9 @@ in the driver (PortAudio's ``input_overflow``, a DAQmx buffer overrun), is
 carried to the consumer as the number of samples missing before the next
 chunk, so it is reported, never hidden:
 
-- `LiveSource` restarts its revolution cutter after a loss (a revolution
-  spanning a hole would be the wrong shape: the phase of the shaft is lost);
+- `LiveSource` restarts its revolution cutters after a loss (a revolution
+  spanning a hole would be the wrong shape: the phase of the shaft is lost),
+  the load channel's with the vibration's, so loads stay with their revolutions;
 - the revolutions the hole held are estimated (samples lost over samples per
   revolution, at least one) and handed on as the next block's ``lost_before``;
 - the streaming client numbers them and sends them to the server as a
@@ -32,7 +33,7 @@ from numpy.typing import NDArray
 from gearwatch.agent.channels import ChannelCut, ChannelCutter, VibrationChannel
 from gearwatch.agent.sources import MAX_BLOCK, Pacer, RevolutionBlock, SourceError
 from gearwatch.agent.speed import SpeedEstimator
-from gearwatch.agent.stream_framing import StreamCutter
+from gearwatch.agent.stream_framing import Cut, StreamCutter
 
 __all__ = ["UNKNOWN_LOSS", "LiveSource", "Piece", "SampleRing"]
 
@@ -163,6 +164,48 @@ class SampleRing:
             return self._closed and not self._chunks
 
 
+_Cut = tuple[ChannelCut, NDArray[np.float64] | None]
+"""Revolutions on every vibration channel, and each one's mean load (None: no load channel)."""
+
+
+class _Cutters:
+    """The vibration channels' cutter and the load channel's, fed the same frames and tacho.
+
+    Both are built by the same factory, and the boundaries depend only on the
+    sample count and the pulse: they cut the same revolutions, and a count
+    that differs is a bug, raised rather than sent misaligned.
+    """
+
+    def __init__(
+        self, vibration: ChannelCutter, column: int | None, load: StreamCutter | None
+    ) -> None:
+        self.vibration = vibration
+        self._column = column
+        self._load = load
+
+    def push(self, frames: NDArray[np.float64], tacho: NDArray[np.float64] | None) -> _Cut:
+        """Cut the next frames on every channel."""
+        cut = self.vibration.push(frames, tacho)
+        if self._load is None or self._column is None:
+            return cut, None
+        return self._joined(cut, self._load.push(frames[:, self._column], tacho))
+
+    def finish(self) -> _Cut:
+        """The device stopped: what every channel can still cut."""
+        cut = self.vibration.finish()
+        if self._load is None:
+            return cut, None
+        return self._joined(cut, self._load.finish())
+
+    @staticmethod
+    def _joined(cut: ChannelCut, load: Cut) -> _Cut:
+        if len(load) != len(cut):
+            raise RuntimeError(
+                f"the load channel cut {len(load)} revolutions, the vibration {len(cut)}"
+            )
+        return cut, np.asarray(load.rows.mean(axis=1), dtype=np.float64)
+
+
 class LiveSource:
     """Revolutions from a device that fills a `SampleRing`, with its losses reported.
 
@@ -195,6 +238,11 @@ class LiveSource:
         Estimates the speed from the vibration (no tacho).
     max_revolutions : int or None
         Stop after this many (``None``: until the device stops).
+    load_channel : int or None
+        The operating load's column (a torque or current transducer's analog
+        output): cut by a cutter of its own from ``new_cutter``, fed the same
+        tacho, so at the same boundaries as the vibration, and restarted with
+        it after a loss; each revolution's mean is sent as its ``load``.
     """
 
     def __init__(
@@ -211,8 +259,10 @@ class LiveSource:
         speed_rpm: float | None = None,
         speed: SpeedEstimator | None = None,
         max_revolutions: int | None = None,
+        load_channel: int | None = None,
     ) -> None:
         self.name = name
+        self._load = load_channel
         self._start = start
         self._spr = samples_per_rev
         self._channels = tuple(channels)
@@ -283,16 +333,17 @@ class LiveSource:
     def _done(self) -> bool:
         return self._max is not None and self.revolutions >= self._max
 
-    def _fresh_cutter(self) -> ChannelCutter:
-        return ChannelCutter(self._channels, self._new_cutter)
+    def _fresh_cutter(self) -> _Cutters:
+        load = None if self._load is None else self._new_cutter()
+        return _Cutters(ChannelCutter(self._channels, self._new_cutter), self._load, load)
 
-    def _cut(self, cutter: ChannelCutter, frames: NDArray[np.float64]) -> ChannelCut:
+    def _cut(self, cutter: _Cutters, frames: NDArray[np.float64]) -> _Cut:
         if self._estimator is not None:
             self._estimator.push(frames[:, self._channel])
         tacho = None if self._tacho is None else frames[:, self._tacho]
         return cutter.push(frames, tacho)
 
-    def _on_loss(self, lost: int, cutter: ChannelCutter) -> ChannelCutter:
+    def _on_loss(self, lost: int, cutter: _Cutters) -> _Cutters:
         """Count the revolutions a hole held, and restart the cutting after it."""
         if lost == UNKNOWN_LOSS:
             revolutions = 1
@@ -311,9 +362,12 @@ class LiveSource:
             self._estimator.reset()
         return self._fresh_cutter()
 
-    def _emit(self, cut: ChannelCut) -> Iterator[RevolutionBlock]:
+    def _emit(self, both: _Cut) -> Iterator[RevolutionBlock]:
+        cut, loads = both
         if self._max is not None:
-            cut = cut.select(slice(0, self._max - self.revolutions))
+            keep = slice(0, self._max - self.revolutions)
+            cut = cut.select(keep)
+            loads = None if loads is None else loads[keep]
         speeds = cut.cut.speeds_rpm
         for first in range(0, len(cut), MAX_BLOCK):
             piece = cut.select(slice(first, first + MAX_BLOCK))
@@ -332,6 +386,7 @@ class LiveSource:
                 part,
                 self._pacer.stamp(part.shape[0]),
                 speed,
+                None if loads is None else loads[first : first + MAX_BLOCK],
                 lost_before=lost,
                 channel=self._channels[0].name,
                 more_channels=piece.more,

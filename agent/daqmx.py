@@ -21,6 +21,11 @@ IEPE accelerometers: ``iepe_current_ma`` (2 or 4 mA usually; 0 for a
 voltage input), ``coupling`` (``ac``: IEPE's bias removed in hardware),
 ``sensitivity_mv_per_g`` (samples in g; none: in volts).
 
+Operating load: ``load_channel`` adds one more physical channel to the task
+(a voltage input, DC-coupled, no excitation, ±``load_range`` V), sampled on
+the same clock, so it is cut at the vibration's boundaries; each revolution's
+mean is sent as its ``load``.
+
 The layers, so that everything but the driver's calls is tested without NI's
 driver (none exists on the machines this was written on):
 
@@ -149,9 +154,27 @@ class DaqmxOptions:
     max_revolutions: int | None = field(
         default=None, metadata=bounds(minimum=1, help="stop after this many revolutions")
     )
+    load_channel: str | None = field(
+        default=None,
+        metadata=bounds(
+            help="one more analog input for the operating load, e.g. Dev1/ai3 (its mean a rev)"
+        ),
+    )
+    load_range: float = field(
+        default=10.0, metadata=bounds(above=0, help="the load input's ± range, V (DC, no IEPE)")
+    )
 
     def __post_init__(self) -> None:
         self.vibration()  # raises OptionError for a channel outside the inputs
+        if self.load_channel is not None:
+            if not self.load_channel.strip():
+                raise OptionError("load_channel", "a physical channel, e.g. Dev1/ai3")
+            if self.load_channel in self.inputs():
+                raise OptionError(
+                    "load_channel", "another input than the vibration's (physical_channels)"
+                )
+            if self.load_channel in (self.counter, self.counter_terminal, self.clock_terminal):
+                raise OptionError("load_channel", "another input than the tacho's or clock's")
         if self.clock == "encoder":
             if self.clock_terminal is None or self.max_rate is None:
                 raise OptionError("clock_terminal", "a PFI terminal, with max_rate, for encoder")
@@ -213,6 +236,14 @@ def plan_task(options: DaqmxOptions, context: SourceContext) -> TaskPlan:
         )
         for physical in options.inputs()
     ]
+    load = None
+    if options.load_channel is not None:  # a plain voltage: DC, no excitation
+        load = len(channel)
+        channel.append(
+            AnalogChannel(
+                options.load_channel, options.load_range, None, 0.0, "dc", options.terminal
+            )
+        )
     rate = clock.rate if isinstance(clock, InternalClock) else clock.max_rate
     return TaskPlan(
         tuple(channel),
@@ -220,6 +251,7 @@ def plan_task(options: DaqmxOptions, context: SourceContext) -> TaskPlan:
         tacho,
         buffer_samples=max(1000, math.ceil(options.buffer_seconds * rate)),
         read_timeout=options.read_timeout,
+        load_column=load,
     )
 
 
@@ -277,6 +309,7 @@ def live_source(
         fs=fs,
         speed_rpm=None if plan.tacho is not None else rpm,
         max_revolutions=options.max_revolutions,
+        load_channel=plan.load_column,
     )
 
 

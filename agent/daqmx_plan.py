@@ -72,6 +72,9 @@ class TaskPlan:
         Samples per channel DAQmx buffers (its overrun happens past this).
     read_timeout : float
         Seconds a read waits for at least one sample.
+    load_column : int or None
+        Which of ``channels`` is the operating load (a plain voltage, after
+        the vibration inputs), or None.
     """
 
     channels: tuple[AnalogChannel, ...]
@@ -79,6 +82,7 @@ class TaskPlan:
     tacho: CounterTacho | None
     buffer_samples: int
     read_timeout: float
+    load_column: int | None = None
 
     @property
     def nominal_rate(self) -> float:

@@ -4,7 +4,8 @@ Sound-card class devices sample on their own clock, so revolutions are cut by
 computed order tracking: a once-per-revolution tacho on a second channel
 (``tacho_channel``), or the nominal speed (``framing.rpm``), and the
 band-limited resampler of `gearwatch.agent.stream_framing`. ``framing.fs`` is
-the rate the device is opened at.
+the rate the device is opened at. ``load_channel`` names another input as the
+operating load, cut at the same boundaries; each revolution's mean is its load.
 
 Needs the ``sounddevice`` package (``pip install 'gearwatch[sounddevice]'``)
 and PortAudio (Debian: ``libportaudio2``). The driver-facing part is
@@ -155,10 +156,6 @@ def soundcard_source(options: SoundcardOptions, context: SourceContext) -> Sourc
             f"{context.origin}: source.type: soundcard needs sounddevice and PortAudio "
             f"(pip install 'gearwatch[sounddevice]'; Debian: libportaudio2): {exc}"
         ) from None
-    if options.load_channel is not None:
-        raise context.error(
-            "load_channel", "no value for the soundcard source (stdin and pipe take one)"
-        )
     cutter, speed = make_cutter(options, context)
     del cutter  # built again for every restart after a loss
     rpm = framing.rpm
@@ -174,4 +171,5 @@ def soundcard_source(options: SoundcardOptions, context: SourceContext) -> Sourc
         speed_rpm=speed,
         speed=make_speed_estimator(options, context),
         max_revolutions=options.max_revolutions,
+        load_channel=options.load_channel,
     )

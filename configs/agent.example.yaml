@@ -58,6 +58,7 @@ source:
 #   channels: 2
 #   channel: 0
 #   tacho_channel: 1      # or omit, with framing.rpm (and mesh_teeth to estimate the speed)
+#   load_channel: 2       # (with channels: 3) each revolution's mean is sent as its load
 #   ring_seconds: 10      # samples held between the device and the sender; overruns are gaps
 # (framing.fs is the rate the device is opened at)
 
@@ -74,6 +75,8 @@ source:
 #   coupling: ac
 #   sensitivity_mv_per_g: 100     # samples in g (omit: volts)
 #   range: 50                     # ± g
+#   load_channel: cDAQ1Mod2/ai0   # one more input (±load_range V, DC): its mean a revolution
+#   load_range: 10
 
 # How revolutions are cut. Angular data needs only samples_per_rev; time-sampled
 # data also its rate fs (Hz) and either a constant rpm or a tacho channel.

@@ -39,7 +39,9 @@ SPR = 1024
 LEAD = FS // 4  # silence first: the first pulse's rising edge must be seen
 PERIOD = 4096  # JACK frames per cycle: long cycles make xruns on a busy machine rarer
 ATTEMPTS = 3
+CAPTURE = 3  # JACK capture ports, so PortAudio offers 3 inputs: vibration, tacho, load
 SERVERS = itertools.count()
+LOAD_MEAN, LOAD_SWING = 0.3, 0.2  # the load channel's signal (`played_load`)
 
 
 def missing(message: str) -> None:
@@ -64,7 +66,10 @@ def jack_server(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
     monkeypatch.setenv("JACK_DEFAULT_SERVER", name)
     monkeypatch.setenv("JACK_NO_AUDIO_RESERVATION", "1")
     server = subprocess.Popen(
-        ["jackd", "--no-realtime", "-n", name, "-d", "dummy", "-r", str(FS), "-p", str(PERIOD)],
+        [
+            *("jackd", "--no-realtime", "-n", name, "-d", "dummy"),
+            *("-r", str(FS), "-p", str(PERIOD), "-C", str(CAPTURE)),
+        ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
     )
@@ -96,6 +101,11 @@ def wait_for_server(name: str, server: subprocess.Popen[bytes]) -> None:
     pytest.fail("jackd did not start in 10 s")
 
 
+def played_load(n: np.ndarray) -> np.ndarray:
+    """The load played on the third output: a slow swing, sample ``n`` from the first pulse."""
+    return LOAD_MEAN + LOAD_SWING * np.sin(2 * np.pi * n / (PLAYED * REVOLUTION))
+
+
 class Player:
     """A JACK client playing the test signal, ``PLAYED`` revolutions from `go` on."""
 
@@ -103,22 +113,24 @@ class Player:
         import jack
 
         self.client = jack.Client("gearwatch-player", servername=server, no_start_server=True)
-        self.outs = [self.client.outports.register(f"out_{i}") for i in range(2)]
+        self.outs = [self.client.outports.register(f"out_{i}") for i in range(CAPTURE)]
         self.started = threading.Event()
         self.position = 0
         self.client.set_process_callback(self.process)
         self.client.activate()
 
     def process(self, frames: int) -> None:
-        vibration, pulse = (port.get_array() for port in self.outs)
+        vibration, pulse, load = (port.get_array() for port in self.outs)
         if not self.started.is_set():
             vibration[:] = 0.0
             pulse[:] = 0.0
+            load[:] = 0.0
             return
         n = np.arange(self.position, self.position + frames) - LEAD
         playing = (n >= 0) & (n < PLAYED * REVOLUTION)
         vibration[:] = np.where(playing, AMPLITUDE * np.sin(2 * np.pi * ORDER * n / REVOLUTION), 0)
         pulse[:] = np.where(playing & (n % REVOLUTION < REVOLUTION // 10), 1.0, 0.0)
+        load[:] = np.where(playing, played_load(n), 0.0)
         self.position += frames
 
     def wait_for(self, prefix: str, seconds: float) -> bool:
@@ -144,7 +156,7 @@ class Player:
         self.client.close()
 
 
-def record(server: str, device: int) -> list[RevolutionBlock]:
+def record(server: str, device: int, **more: Any) -> list[RevolutionBlock]:
     """Play the signal once into the source's PortAudio stream; the blocks it cut."""
     options: dict[str, Any] = {
         "type": "soundcard",
@@ -153,6 +165,7 @@ def record(server: str, device: int) -> list[RevolutionBlock]:
         "tacho_channel": 1,
         "tacho_level": 0.5,
         "seconds": 4.0,
+        **more,
     }
     source = build_source(
         SourceConfig("soundcard", options, "test"), FramingConfig(samples_per_rev=SPR, fs=FS)
