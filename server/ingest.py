@@ -509,14 +509,7 @@ class Ingest:
             for unit in units[::-1]:  # the asset's own row last: channels first
                 self._relearn_channel(unit)
         for unit in units:
-            self._metrics.board.remove_asset(unit.key)
-            self._metrics.board.ensure_asset(
-                unit.key,
-                [s.name for s in unit.pipeline.slots],
-                revolutions=unit.pipeline.revolutions,
-                last_timestamp=unit.last_timestamp,
-                bins=unit.pipeline.bin_labels(),
-            )
+            self._reset_board(unit)
         log.warning("asset %s: re-learning on operator request (%d channels)", asset, len(units))
         return True
 
@@ -660,15 +653,16 @@ class Ingest:
         return restored.detectors
 
     def _reset_board(self, served: ServedAsset) -> None:
-        """The asset's metrics as after a restart on its new state (counters start again)."""
-        self._metrics.board.remove_asset(served.name)
+        """A channel's metrics as after a restart on its new state (counters start again)."""
+        self._metrics.board.remove_asset(served.key)
         self._metrics.board.ensure_asset(
-            served.name,
+            served.key,
             [s.name for s in served.pipeline.slots],
             revolutions=served.pipeline.revolutions,
             last_timestamp=served.last_timestamp,
+            bins=served.pipeline.bin_labels(),
         )
-        self._metrics.board.restore(served.name, {}, served.pipeline.slots)
+        self._metrics.board.restore(served.key, {}, served.pipeline.slots)
 
     def evidence(self, asset: str) -> list[bytes] | None:
         """The asset's kept evidence (`gearwatch.server.evidence`); None if it is not served."""
