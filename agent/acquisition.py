@@ -30,10 +30,15 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from gearwatch.agent.channels import ChannelCut, ChannelCutter, VibrationChannel
+from gearwatch.agent.channels import (
+    ChannelCutter,
+    LoadedCut,
+    LoadedCutter,
+    VibrationChannel,
+)
 from gearwatch.agent.sources import MAX_BLOCK, Pacer, RevolutionBlock, SourceError
 from gearwatch.agent.speed import SpeedEstimator
-from gearwatch.agent.stream_framing import Cut, StreamCutter
+from gearwatch.agent.stream_framing import StreamCutter
 
 __all__ = ["UNKNOWN_LOSS", "LiveSource", "Piece", "SampleRing"]
 
@@ -164,48 +169,6 @@ class SampleRing:
             return self._closed and not self._chunks
 
 
-_Cut = tuple[ChannelCut, NDArray[np.float64] | None]
-"""Revolutions on every vibration channel, and each one's mean load (None: no load channel)."""
-
-
-class _Cutters:
-    """The vibration channels' cutter and the load channel's, fed the same frames and tacho.
-
-    Both are built by the same factory, and the boundaries depend only on the
-    sample count and the pulse: they cut the same revolutions, and a count
-    that differs is a bug, raised rather than sent misaligned.
-    """
-
-    def __init__(
-        self, vibration: ChannelCutter, column: int | None, load: StreamCutter | None
-    ) -> None:
-        self.vibration = vibration
-        self._column = column
-        self._load = load
-
-    def push(self, frames: NDArray[np.float64], tacho: NDArray[np.float64] | None) -> _Cut:
-        """Cut the next frames on every channel."""
-        cut = self.vibration.push(frames, tacho)
-        if self._load is None or self._column is None:
-            return cut, None
-        return self._joined(cut, self._load.push(frames[:, self._column], tacho))
-
-    def finish(self) -> _Cut:
-        """The device stopped: what every channel can still cut."""
-        cut = self.vibration.finish()
-        if self._load is None:
-            return cut, None
-        return self._joined(cut, self._load.finish())
-
-    @staticmethod
-    def _joined(cut: ChannelCut, load: Cut) -> _Cut:
-        if len(load) != len(cut):
-            raise RuntimeError(
-                f"the load channel cut {len(load)} revolutions, the vibration {len(cut)}"
-            )
-        return cut, np.asarray(load.rows.mean(axis=1), dtype=np.float64)
-
-
 class LiveSource:
     """Revolutions from a device that fills a `SampleRing`, with its losses reported.
 
@@ -333,17 +296,17 @@ class LiveSource:
     def _done(self) -> bool:
         return self._max is not None and self.revolutions >= self._max
 
-    def _fresh_cutter(self) -> _Cutters:
+    def _fresh_cutter(self) -> LoadedCutter:
         load = None if self._load is None else self._new_cutter()
-        return _Cutters(ChannelCutter(self._channels, self._new_cutter), self._load, load)
+        return LoadedCutter(ChannelCutter(self._channels, self._new_cutter), self._load, load)
 
-    def _cut(self, cutter: _Cutters, frames: NDArray[np.float64]) -> _Cut:
+    def _cut(self, cutter: LoadedCutter, frames: NDArray[np.float64]) -> LoadedCut:
         if self._estimator is not None:
             self._estimator.push(frames[:, self._channel])
         tacho = None if self._tacho is None else frames[:, self._tacho]
         return cutter.push(frames, tacho)
 
-    def _on_loss(self, lost: int, cutter: _Cutters) -> _Cutters:
+    def _on_loss(self, lost: int, cutter: LoadedCutter) -> LoadedCutter:
         """Count the revolutions a hole held, and restart the cutting after it."""
         if lost == UNKNOWN_LOSS:
             revolutions = 1
@@ -362,7 +325,7 @@ class LiveSource:
             self._estimator.reset()
         return self._fresh_cutter()
 
-    def _emit(self, both: _Cut) -> Iterator[RevolutionBlock]:
+    def _emit(self, both: LoadedCut) -> Iterator[RevolutionBlock]:
         cut, loads = both
         if self._max is not None:
             keep = slice(0, self._max - self.revolutions)

@@ -39,6 +39,8 @@ __all__ = [
     "MAX_CHANNELS",
     "ChannelCut",
     "ChannelCutter",
+    "LoadedCut",
+    "LoadedCutter",
     "VibrationChannel",
     "is_channel_id",
     "vibration_channels",
@@ -235,3 +237,48 @@ class ChannelCutter:
             )
         more = tuple((ch.name, c.rows) for ch, c in zip(self.channels[1:], cuts[1:], strict=True))
         return ChannelCut(cuts[0], more)
+
+
+LoadedCut = tuple[ChannelCut, NDArray[np.float64] | None]
+"""Revolutions on every vibration channel, and each one's mean load (None: no load channel)."""
+
+
+class LoadedCutter:
+    """The vibration channels' cutter and the load channel's, fed the same frames and tacho.
+
+    One for every source that reads a load column beside the vibration (the
+    stdin and pipe sources, the sound card, NI-DAQmx).
+
+    Both are built by the same factory, and the boundaries depend only on the
+    sample count and the pulse: they cut the same revolutions, and a count
+    that differs is a bug, raised rather than sent misaligned.
+    """
+
+    def __init__(
+        self, vibration: ChannelCutter, column: int | None, load: StreamCutter | None
+    ) -> None:
+        self.vibration = vibration
+        self._column = column
+        self._load = load
+
+    def push(self, frames: NDArray[np.float64], tacho: NDArray[np.float64] | None) -> LoadedCut:
+        """Cut the next frames on every channel."""
+        cut = self.vibration.push(frames, tacho)
+        if self._load is None or self._column is None:
+            return cut, None
+        return self._joined(cut, self._load.push(frames[:, self._column], tacho))
+
+    def finish(self) -> LoadedCut:
+        """The device stopped: what every channel can still cut."""
+        cut = self.vibration.finish()
+        if self._load is None:
+            return cut, None
+        return self._joined(cut, self._load.finish())
+
+    @staticmethod
+    def _joined(cut: ChannelCut, load: Cut) -> LoadedCut:
+        if len(load) != len(cut):
+            raise RuntimeError(
+                f"the load channel cut {len(load)} revolutions, the vibration {len(cut)}"
+            )
+        return cut, np.asarray(load.rows.mean(axis=1), dtype=np.float64)

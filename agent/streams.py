@@ -56,6 +56,7 @@ from numpy.typing import NDArray
 from gearwatch.agent.channels import (
     ChannelCut,
     ChannelCutter,
+    LoadedCutter,
     VibrationChannel,
     vibration_channels,
 )
@@ -212,7 +213,8 @@ class StreamSource:
         speed: SpeedEstimator | None = None,
         load: tuple[int, StreamCutter] | None = None,
     ) -> None:
-        self._load = load
+        column, load_cutter = (None, None) if load is None else load
+        self._cutter = LoadedCutter(cutter, column, load_cutter)
         self.name = name
         self._estimator = speed
         self._open = open_stream
@@ -220,7 +222,6 @@ class StreamSource:
         self._frames = Interleaved(channels)
         self._channel = cutter.channels[0].column
         self._tacho = tacho_channel
-        self._cutter = cutter
         self._speed = speed_rpm
         self._pacer = Pacer(None)
         self.revolutions = 0
@@ -259,9 +260,8 @@ class StreamSource:
                 tacho = None if self._tacho is None else frames[:, self._tacho]
                 if self._estimator is not None:
                     self._estimator.push(frames[:, self._channel])
-                cut = self._cutter.push(frames, tacho)
-                yield from self._emit(cut, self._load_push(frames, tacho))
-            yield from self._emit(self._cutter.finish(), self._load_finish())
+                yield from self._emit(*self._cutter.push(frames, tacho))
+            yield from self._emit(*self._cutter.finish())
         finally:
             stream.close()
         self.trailing_bytes = self._frames.leftover
@@ -271,31 +271,12 @@ class StreamSource:
             "%s: input ended: %d revolutions, %d samples outside whole revolutions",
             self.name,
             self.revolutions,
-            self._cutter.dropped_samples,
+            self._cutter.vibration.dropped_samples,
         )
-
-    def _load_push(
-        self, frames: NDArray[np.float64], tacho: NDArray[np.float64] | None
-    ) -> NDArray[np.float64] | None:
-        """Each revolution's mean load among those this read completes (None: no load channel)."""
-        if self._load is None:
-            return None
-        channel, cutter = self._load
-        return np.asarray(cutter.push(frames[:, channel], tacho).rows.mean(axis=1))
-
-    def _load_finish(self) -> NDArray[np.float64] | None:
-        if self._load is None:
-            return None
-        return np.asarray(self._load[1].finish().rows.mean(axis=1))
 
     def _emit(
         self, cut: ChannelCut, loads: NDArray[np.float64] | None = None
     ) -> Iterator[RevolutionBlock]:
-        if loads is not None and loads.shape != (len(cut),):
-            raise SourceError(  # the same boundaries on both channels: a bug if not
-                f"{self.name}: the load channel gave {loads.size} revolutions, the "
-                f"vibration {len(cut)}"
-            )
         finite = cut.finite()  # a revolution is left out on every channel together
         if loads is not None:
             finite &= np.isfinite(loads)
@@ -317,7 +298,7 @@ class StreamSource:
                 self._pacer.stamp(rows.shape[0]),
                 speed,
                 load,
-                channel=self._cutter.channels[0].name,
+                channel=self._cutter.vibration.channels[0].name,
                 more_channels=part.more,
             )
 
