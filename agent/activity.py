@@ -15,8 +15,9 @@ configured):
   still pending is logged, so every rejection is counted in some line.
 - `ActivityReporter`: one summary line per interval: revolutions sent,
   acknowledged and buffered (unacknowledged), rejections by reason,
-  revolutions lost in acquisition, reconnects, and what was sent since the
-  previous line.
+  revolutions lost in acquisition, reconnects (streams re-established after
+  an outage), failed connection attempts (when any), and what was sent since
+  the previous line.
 
 A server rejecting every frame of a 1,000 revolution/s agent therefore
 writes one line per reason per minute, not a thousand a second.
@@ -159,6 +160,8 @@ class ActivityCounts:
     overruns: int
     dropped: int
     reconnects: int
+    failed_attempts: int = 0
+    """Connection attempts that got no working stream (the outages' retries)."""
 
 
 def summary_line(asset: str, counts: ActivityCounts, *, sent_before: int, seconds: float) -> str:
@@ -174,6 +177,8 @@ def summary_line(asset: str, counts: ActivityCounts, *, sent_before: int, second
     rejected = sum(counts.rejected.values())
     reasons = ", ".join(f"{r}: {n}" for r, n in sorted(counts.rejected.items()))
     dropped = f", {counts.dropped} dropped by the full buffer" if counts.dropped else ""
+    if counts.failed_attempts:
+        dropped += f", {counts.failed_attempts} failed connection attempts"
     return (
         f"asset {asset}: {counts.sent} revolutions sent ({counts.sent - sent_before} in the "
         f"last {seconds:.1f} s), {counts.acknowledged} acknowledged, {counts.buffered} "

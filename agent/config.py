@@ -11,6 +11,8 @@ come from and how they are cut and batched (``configs/agent.example.yaml``)::
     buffer: {type: disk, path: /var/lib/gearwatch/buffer/gearbox-1, max_bytes: 268435456}
     connect_timeout_seconds: 30
     summary_interval_seconds: 60
+    heartbeat_seconds: 10
+    ack_timeout_seconds: 30
 
 Files are parsed with ``yaml.safe_load`` only. Every error names the file, the
 key and what was expected, because an agent is usually configured by someone
@@ -30,6 +32,7 @@ from typing import Any
 
 from gearwatch.agent.activity import DEFAULT_SUMMARY_INTERVAL
 from gearwatch.agent.credentials import ClientTlsConfig, parse_client_tls, parse_token_file
+from gearwatch.agent.transport_liveness import ACK_TIMEOUT_SECONDS, HEARTBEAT_SECONDS
 from gearwatch.common.config_file import ConfigError
 from gearwatch.common.config_file import load_yaml as read_yaml
 from gearwatch.common.ids import ASSET_ID_RULE, check_asset_id, check_grpc_target
@@ -244,6 +247,15 @@ class AgentConfig:
     ``summary_interval_seconds`` paces the log: one summary line per interval,
     and rejected frames at most one line per reason per interval
     (`gearwatch.agent.activity`).
+
+    ``heartbeat_seconds``: after that long with nothing sent, the agent sends
+    an empty batch, so a proxy's idle timeout (HAProxy's ``timeout
+    client/server``) never cuts a quiet stream; keep it well below that
+    timeout. ``ack_timeout_seconds``: a stream whose oldest batch or heartbeat
+    has waited that long for its Ack is given up and reopened (a replica that
+    hung behind a proxy); keep it above the server's worst batch (its 5 s
+    detector deadline several times over). ``None`` turns either off
+    (`gearwatch.agent.transport_liveness`).
     """
 
     server: str
@@ -259,6 +271,8 @@ class AgentConfig:
     tls: ClientTlsConfig | None = None
     token_file: Path | None = None
     summary_interval_seconds: float = DEFAULT_SUMMARY_INTERVAL
+    heartbeat_seconds: float | None = HEARTBEAT_SECONDS
+    ack_timeout_seconds: float | None = ACK_TIMEOUT_SECONDS
 
 
 def _server(opts: Options) -> str:
@@ -383,6 +397,8 @@ def parse_config(data: Any, origin: str) -> AgentConfig:
         tls=tls,
         token_file=parse_token_file(opts, tls),
         summary_interval_seconds=opts.number("summary_interval_seconds", DEFAULT_SUMMARY_INTERVAL),
+        heartbeat_seconds=opts.optional_number("heartbeat_seconds", HEARTBEAT_SECONDS),
+        ack_timeout_seconds=opts.optional_number("ack_timeout_seconds", ACK_TIMEOUT_SECONDS),
     )
     if not isinstance(config.agent_id, str):
         raise opts.error("agent_id", "a string", config.agent_id)

@@ -18,24 +18,29 @@ server applies each revolution once (`gearwatch.agent.send_buffer`).
 What it logs (`gearwatch.agent.activity`): a line on connect (the target,
 the assets, the server's committed position and what is to be resent), one
 on reconnect after an outage (its downtime and the revolutions resent), one
-per gap (range and reason), a warning per failed attempt, a summary every
+per gap (range and reason), a warning when an outage starts, a summary every
 ``summary_interval_seconds`` and rejected frames at most once per reason per
 interval, with their count.
 
+Behind a load balancer (`gearwatch.agent.transport_liveness`): an empty batch
+is sent as a heartbeat after ``heartbeat_seconds`` of quiet, so a proxy never
+cuts an idle stream, and a stream whose oldest batch or heartbeat waits for
+its Ack beyond ``ack_timeout_seconds`` is given up and reopened.
+
 Reconnects wait with jittered exponential backoff (0.2 s doubling to 10 s) and
-happen only for UNAVAILABLE, DEADLINE_EXCEEDED and RESOURCE_EXHAUSTED; any
-other status (INVALID_ARGUMENT, UNAUTHENTICATED, PERMISSION_DENIED, ...) is
-fatal. An outage longer than ``connect_timeout_seconds`` is fatal too.
+happen for UNAVAILABLE, DEADLINE_EXCEEDED, RESOURCE_EXHAUSTED, a CANCELLED the
+agent did not cause, and an INTERNAL or UNKNOWN showing a stream reset on the
+way (`gearwatch.agent.transport_retry`); any other status is fatal, as is an
+outage longer than ``connect_timeout_seconds``. An outage is logged once when
+it starts (later attempts at DEBUG) and once when a stream works again.
 """
 
 from __future__ import annotations
 
 import logging
-import random
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, cast
 
 import grpc
@@ -51,6 +56,19 @@ from gearwatch.agent.credentials import ChannelSecurity, open_channel
 from gearwatch.agent.record_stores import MemoryStore, RecordStore, encode_revolution
 from gearwatch.agent.send_buffer import SendBuffer
 from gearwatch.agent.sources import RevolutionBlock
+from gearwatch.agent.transport_liveness import (
+    ACK_TIMEOUT_SECONDS,
+    HEARTBEAT_SECONDS,
+    Handoff,
+    StreamLiveness,
+    outgoing,
+)
+from gearwatch.agent.transport_result import (
+    ServerUnreachableError,
+    TransportError,
+    TransportResult,
+)
+from gearwatch.agent.transport_retry import RETRYABLE, Backoff, classify
 from gearwatch.common.wire import ASSET_METADATA_KEY
 from gearwatch.v1 import ingest_pb2
 
@@ -77,75 +95,7 @@ KEEPALIVE_OPTIONS: tuple[tuple[str, int], ...] = (
 )
 """Keepalive settings; they must agree with the server's (a test checks it)."""
 
-RETRYABLE = frozenset(
-    {
-        grpc.StatusCode.UNAVAILABLE,
-        grpc.StatusCode.DEADLINE_EXCEEDED,
-        grpc.StatusCode.RESOURCE_EXHAUSTED,
-    }
-)
-"""Status codes worth reconnecting for; every other one ends the agent."""
-
 _STREAM_PATH = "/{}/{}".format(ingest_pb2.DESCRIPTOR.services_by_name["Ingest"].full_name, "Stream")
-
-
-class TransportError(RuntimeError):
-    """The agent cannot go on: a fatal status, a refused asset, or a failing source."""
-
-    def __init__(self, message: str, code: grpc.StatusCode | None = None) -> None:
-        super().__init__(message)
-        self.code = code
-
-
-class ServerUnreachableError(TransportError):
-    """No working stream for longer than the connect timeout."""
-
-
-@dataclass(frozen=True)
-class TransportResult:
-    """What happened to the revolutions, counted once each (resends apart).
-
-    ``rejected`` counts per reason (the server's ``reason`` label), with one
-    example message per reason in ``examples``; ``unacknowledged`` is what was
-    still in the buffer when the run stopped (0 after a clean finish).
-    """
-
-    sent: int
-    resent: int
-    acknowledged: int
-    rejected: Mapping[str, int]
-    examples: Mapping[str, str]
-    reconnects: int
-    unacknowledged: int
-    next_sequence: int | None
-    dropped: int = 0
-    """Revolutions the buffer gave up unacknowledged (full disk buffer: oldest first)."""
-    damaged: int = 0
-    """Records found damaged in the disk buffer (on recovery or on reading)."""
-    overruns: int = 0
-    """Revolutions lost in acquisition (a live source's overruns), reported as gaps."""
-
-    @property
-    def rejected_total(self) -> int:
-        """All rejected revolutions."""
-        return sum(self.rejected.values())
-
-
-@dataclass(frozen=True)
-class Backoff:
-    """Jittered exponential backoff: attempt ``n`` waits in ``[d/2, d]``, ``d = base·2ⁿ ≤ cap``.
-
-    Half the delay is random so that agents cut off together do not return together.
-    """
-
-    base: float = 0.2
-    cap: float = 10.0
-    rng: random.Random = field(default_factory=random.Random, compare=False)
-
-    def delay(self, attempt: int) -> float:
-        """Seconds to wait before reconnect attempt ``attempt`` (0 is the first retry)."""
-        ceiling = min(self.cap, self.base * 2.0 ** min(attempt, 32))
-        return ceiling / 2 + self.rng.uniform(0, ceiling / 2)
 
 
 if TYPE_CHECKING:  # grpc's classes are generic only in the grpc-stubs
@@ -154,6 +104,10 @@ if TYPE_CHECKING:  # grpc's classes are generic only in the grpc-stubs
 
 class _HandshakeTimeoutError(Exception):
     """The server accepted the connection but sent no Welcome in time."""
+
+
+class _AckTimeoutError(Exception):
+    """A batch or heartbeat waited for its Ack beyond the bound: the agent gave the stream up."""
 
 
 class StreamClient:
@@ -191,6 +145,12 @@ class StreamClient:
     summary_interval_seconds : float
         Seconds between two summary lines in the log, and between two lines
         of rejected frames of one reason (`gearwatch.agent.activity`).
+    heartbeat_seconds : float or None
+        Quiet time after which an empty batch is sent (well below a proxy's
+        idle timeout); None: no heartbeat.
+    ack_timeout_seconds : float or None
+        Longest wait for a batch's or heartbeat's Ack before the stream is
+        given up and reopened; None: no bound.
     """
 
     def __init__(
@@ -209,9 +169,14 @@ class StreamClient:
         security: ChannelSecurity | None = None,
         store: RecordStore | None = None,
         summary_interval_seconds: float = DEFAULT_SUMMARY_INTERVAL,
+        heartbeat_seconds: float | None = HEARTBEAT_SECONDS,
+        ack_timeout_seconds: float | None = ACK_TIMEOUT_SECONDS,
     ) -> None:
         if batch_revolutions < 1 or max_buffer_revolutions < batch_revolutions:
             raise ValueError("need 1 <= batch_revolutions <= max_buffer_revolutions")
+        for name, value in (("heartbeat", heartbeat_seconds), ("ack_timeout", ack_timeout_seconds)):
+            if value is not None and not value > 0:
+                raise ValueError(f"{name}_seconds must be positive or None, got {value!r}")
         self.target = target
         self.asset = asset
         self.agent_id = agent_id
@@ -227,6 +192,11 @@ class StreamClient:
         self._limit = max_message_bytes  # lowered to the server's limit by the Welcome
         self._oversized: int | None = None  # bytes of a lone revolution over the limit
         self._backoff = backoff or Backoff()
+        self._heartbeat = heartbeat_seconds
+        self._ack_timeout = ack_timeout_seconds
+        self._failed_attempts = 0
+        self._heartbeats = 0
+        self._episode_failures = 0  # failed attempts of the outage under way
         self._security = security
         self._stopping = threading.Event()
         self._aborting = threading.Event()
@@ -264,6 +234,8 @@ class StreamClient:
             dropped=counts.dropped,
             damaged=counts.damaged,
             overruns=counts.overruns,
+            failed_attempts=self._failed_attempts,
+            heartbeats=self._heartbeats,
         )
 
     def run(self, blocks: Iterable[RevolutionBlock]) -> TransportResult:
@@ -305,6 +277,7 @@ class StreamClient:
             overruns=counts.overruns,
             dropped=counts.dropped,
             reconnects=self._reconnects,
+            failed_attempts=self._failed_attempts,
         )
 
     def _produce(self, blocks: Iterable[RevolutionBlock]) -> None:
@@ -353,32 +326,16 @@ class StreamClient:
         outage_start = time.monotonic()
         while not self._done():
             welcomes = self._welcomes
-            try:
-                self._stream_once()
-                reason = "the server ended the stream"
-            except grpc.RpcError as err:
-                code = err.code()
-                if self._aborting.is_set():
-                    return
-                if code not in RETRYABLE:
-                    raise TransportError(
-                        f"{self.target}: {code.name}: {err.details()}", code
-                    ) from None
-                if code is grpc.StatusCode.RESOURCE_EXHAUSTED and self._oversized is not None:
-                    raise TransportError(
-                        f"{self.target}: one revolution is {self._oversized} bytes, over the "
-                        f"server's message limit of {self._limit} bytes: raise the server's "
-                        "grpc.max_message_bytes or lower samples_per_rev",
-                        code,
-                    ) from None
-                reason = f"{code.name}: {err.details()}"
-            except _HandshakeTimeoutError:
-                reason = f"no Welcome within {self._handshake_timeout:g} s"
-            if self._done():
+            reason = self._attempt()
+            if reason is None or self._done():
                 return
-            if self._welcomes != welcomes:
+            if self._welcomes != welcomes:  # the stream worked: a new outage starts now
                 attempt, outage_start = 0, time.monotonic()
                 self._down_since = outage_start
+                self._episode_failures = 0
+            else:
+                self._failed_attempts += 1
+                self._episode_failures += 1
             delay = self._backoff.delay(attempt)
             attempt += 1
             down = time.monotonic() - outage_start
@@ -387,22 +344,61 @@ class StreamClient:
                     f"cannot stream to {self.target} for {self._connect_timeout:g} s: {reason}",
                     grpc.StatusCode.UNAVAILABLE,
                 )
-            log.warning("asset %s: %s; reconnecting in %.2f s", self.asset, reason, delay)
-            self._reconnects += 1
+            # Once per outage at WARNING, with its reason; the attempts after it at DEBUG.
+            level = logging.WARNING if attempt == 1 else logging.DEBUG
+            log.log(level, "asset %s: %s; reconnecting in %.2f s", self.asset, reason, delay)
             self._aborting.wait(delay)
+
+    def _attempt(self) -> str | None:
+        """One stream; why it ended, to be retried (None: the agent is stopping).
+
+        Raises
+        ------
+        TransportError
+            When the end is final (`gearwatch.agent.transport_retry`).
+        """
+        try:
+            self._stream_once()
+        except grpc.RpcError as err:
+            if self._aborting.is_set():
+                return None
+            code = err.code()
+            # The agent's own cancels raised their own errors above (abort, no Welcome,
+            # no Ack); a CANCELLED here came from the other end, or a proxy.
+            end = classify(code, err.details(), cancelled_by_agent=False)
+            if not end.retry:
+                raise TransportError(f"{self.target}: {end.reason}", code) from None
+            if code is grpc.StatusCode.RESOURCE_EXHAUSTED and self._oversized is not None:
+                raise TransportError(
+                    f"{self.target}: one revolution is {self._oversized} bytes, over the "
+                    f"server's message limit of {self._limit} bytes: raise the server's "
+                    "grpc.max_message_bytes or lower samples_per_rev",
+                    code,
+                ) from None
+            return end.reason
+        except _HandshakeTimeoutError:
+            return f"no Welcome within {self._handshake_timeout:g} s"
+        except _AckTimeoutError as exc:
+            return str(exc)
+        return "the server ended the stream"
 
     def _stream_once(self) -> None:
         """One stream, from the Hello until it ends."""
         generation = self._buffer.open()
         welcomed = threading.Event()
         timed_out = threading.Event()
+        liveness = StreamLiveness(self._ack_timeout)
+        handoff = Handoff()
+        requests = outgoing(
+            self._hello(), handoff, liveness, heartbeat=self._heartbeat, welcomed=welcomed
+        )
         with open_channel(self.target, self._security, self._channel_options()) as channel:
             stream: _Stream = channel.stream_stream(
                 _STREAM_PATH,
                 request_serializer=ingest_pb2.AgentMessage.SerializeToString,
                 response_deserializer=ingest_pb2.ServerMessage.FromString,
             )
-            call = stream(self._requests(generation), metadata=((ASSET_METADATA_KEY, self.asset),))
+            call = stream(requests, metadata=((ASSET_METADATA_KEY, self.asset),))
             cancel = cast(Callable[[], object], call.cancel)
 
             def expire() -> None:
@@ -414,21 +410,39 @@ class StreamClient:
             timer.daemon = True
             timer.start()
             self._cancel = cancel
+            handoff.pump(lambda: self._next_batch(generation))
+            liveness.watch(cancel)
             try:
                 for message in call:
                     if message.WhichOneof("kind") == "welcome":
                         self._on_welcome(message.welcome)
                         welcomed.set()
-                    elif message.WhichOneof("kind") == "ack":
+                    elif message.WhichOneof("kind") == "ack" and not liveness.acked():
                         self._buffer.ack(message.ack)
             except grpc.RpcError:
+                if handoff.error is not None:
+                    raise TransportError(
+                        f"reading the buffer failed: {handoff.error}"
+                    ) from handoff.error
                 if timed_out.is_set():
                     raise _HandshakeTimeoutError from None
+                if liveness.expired:
+                    raise _AckTimeoutError(self._ack_overdue(liveness)) from None
                 raise
             finally:
                 self._cancel = None
                 timer.cancel()
+                liveness.stop()
+                handoff.close()
+                self._heartbeats += liveness.heartbeats
                 self._buffer.close(generation)
+
+    def _ack_overdue(self, liveness: StreamLiveness) -> str:
+        what = f"{liveness.heartbeats} heartbeats" if liveness.heartbeats else "no heartbeat"
+        return (
+            f"no Ack within the bound of {self._ack_timeout:g} s (ack_timeout_seconds; "
+            f"{what} sent on the stream): the agent gave the stream up"
+        )
 
     def _channel_options(self) -> list[tuple[str, int]]:
         return [
@@ -460,34 +474,38 @@ class StreamClient:
                 resend,
             )
             return
+        self._reconnects += 1
         log.info(
             "asset %s: reconnected to %s after %.1f s down (reconnect %d), committed %s; "
-            "resending %d revolutions",
+            "resending %d revolutions (%d attempts failed meanwhile)",
             self.asset,
             self.target,
             time.monotonic() - self._down_since,
             self._reconnects,
             "nothing" if committed is None else committed,
             resend,
+            self._episode_failures,
         )
         self._down_since = None
 
-    def _requests(self, generation: int) -> Iterator[ingest_pb2.AgentMessage]:
-        yield ingest_pb2.AgentMessage(
+    def _hello(self) -> ingest_pb2.AgentMessage:
+        return ingest_pb2.AgentMessage(
             hello=ingest_pb2.Hello(
                 assets=[self.asset],
                 agent_id=self.agent_id,
                 protocol_version=ingest_pb2.PROTOCOL_VERSION_1,
             )
         )
-        while True:
-            batch = self._buffer.take(generation, self._batch, self._latency, self._limit - 1024)
-            if batch is None:
-                return
-            message = ingest_pb2.AgentMessage(batch=batch)
-            if len(batch.frames) == 1 and message.ByteSize() > self._limit:
-                # One revolution alone is over the server's limit: no batching or
-                # retry can ever deliver it (the server would answer
-                # RESOURCE_EXHAUSTED, which is otherwise retried for ever).
-                self._oversized = message.ByteSize()
-            yield message
+
+    def _next_batch(self, generation: int) -> ingest_pb2.AgentMessage | None:
+        """The next batch of stream ``generation`` (waiting for it); None ends the stream."""
+        batch = self._buffer.take(generation, self._batch, self._latency, self._limit - 1024)
+        if batch is None:
+            return None
+        message = ingest_pb2.AgentMessage(batch=batch)
+        if len(batch.frames) == 1 and message.ByteSize() > self._limit:
+            # One revolution alone is over the server's limit: no batching or
+            # retry can ever deliver it (the server would answer
+            # RESOURCE_EXHAUSTED, which is otherwise retried for ever).
+            self._oversized = message.ByteSize()
+        return message

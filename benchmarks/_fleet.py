@@ -65,14 +65,20 @@ def plugin_host() -> PluginHost:
 def server_config(state: Path, pipeline: str, max_workers: int = 64) -> ServerConfig:
     """A loopback server configuration serving every asset with ``pipeline``.
 
-    ``max_workers`` must exceed the number of agent streams: each open stream
-    holds one thread of the server's pool.
+    ``max_workers`` is the number of agent streams the benchmark opens (the
+    name is the sync server's, whose streams each held a pool thread): the
+    stream and asset caps are raised to it where the defaults (2,000) are lower,
+    so a 5,000-asset fleet is admitted.
     """
     config = load_server_config(
         None, {"grpc_listen": "127.0.0.1:0", "metrics_listen": "127.0.0.1:0", "state": state}
     )
-    grpc = dataclasses.replace(config.grpc, max_workers=max_workers)
-    return dataclasses.replace(config, grpc=grpc, default_pipeline=PIPELINES[pipeline])
+    assets = max(max_workers, config.admission.max_assets)
+    admission = dataclasses.replace(config.admission, max_assets=assets)
+    grpc = dataclasses.replace(config.grpc, max_streams=assets)
+    return dataclasses.replace(
+        config, grpc=grpc, admission=admission, default_pipeline=PIPELINES[pipeline]
+    )
 
 
 def asset_names(count: int) -> list[str]:

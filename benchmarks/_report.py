@@ -96,6 +96,28 @@ def _server_rows(result: dict[str, Any]) -> list[Row]:
                     _verdict_at_least(rate, target) if is_target else "-",
                 )
             )
+    out.extend(_bare_rows(result.get("issue_12")))
+    return out
+
+
+def _bare_rows(issue: dict[str, Any] | None) -> list[Row]:
+    """Issue #12's rows: the default pipeline against the no-op and the bare grpc.aio server."""
+    out: list[Row] = []
+    if issue is None:
+        return out
+    for batch in ("16", "64"):
+        f = issue[batch]
+        headline = batch == "16"
+        out.append(
+            Row(
+                f"2 server all vs bare grpc.aio, {batch} rev/msg",
+                _n(f["all_revolutions_per_cpu_second"], "rev/s/core"),
+                f"bare aio {_n(f['bare_revolutions_per_cpu_second'])}",
+                f"{f['all_vs_bare']:.2f}× bare, {f['all_vs_noop']:.2f}× no-op",
+                "≥ 20,000, ≥ 0.8× no-op, ≥ 0.25× bare" if headline else "-",
+                _verdict_at_least(f["all_revolutions_per_cpu_second"], 20_000) if headline else "-",
+            )
+        )
     return out
 
 

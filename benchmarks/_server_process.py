@@ -7,6 +7,12 @@ end of file) on stdin. A separate process is what lets a benchmark read the
 server's own CPU time and memory from ``/proc`` while the load generator runs
 elsewhere.
 
+With ``--bare`` it serves the same wire with nothing of gearwatch behind it: a
+``grpc.aio`` server that answers the Hello with a Welcome and each FrameBatch
+with an Ack of its last sequence, after one ``numpy.frombuffer`` per frame
+(`_BareIngest`). That is the floor the issue's throughput is measured
+against: what Python gRPC and protobuf cost on the same load.
+
 With ``--profile FILE`` every thread the server starts (its gRPC pool threads,
 which run decoding, detectors, commits and acks) gets its own cProfile
 profiler timed by that thread's CPU clock, so the time a thread spends waiting
@@ -17,6 +23,7 @@ profiles are merged into one pstats file at stop.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import cProfile
 import json
 import logging
@@ -27,14 +34,19 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import AsyncIterator
 from pathlib import Path
 from types import FrameType, TracebackType
 from typing import IO, Any, Self
 
+import grpc
+import grpc.aio
+import numpy as np
 from _fleet import plugin_host, server_config
 from _machine import pin_to_cpu, process_cpu_seconds, process_rss_bytes
 
 from gearwatch.server.app import ServerApp
+from gearwatch.v1 import ingest_pb2
 
 __all__ = ["ServerProcess", "main"]
 
@@ -88,6 +100,101 @@ def _add_rows(old: Any, new: Any) -> Any:
     return (old[0] + new[0], old[1] + new[1], old[2] + new[2], old[3] + new[3], callers)
 
 
+_STREAM_METHOD = "/gearwatch.v1.Ingest/Stream"
+_BARE_MESSAGE_BYTES = 16 * 1024 * 1024
+
+
+class _BareIngest:
+    """The ingest wire with no server behind it: decode each batch, acknowledge its last frame.
+
+    Every frame's samples are read with one ``numpy.frombuffer`` and checked
+    finite (what the cheapest server must do before it may acknowledge), so
+    the figure is protobuf and gRPC's Python layer on the benchmark's load
+    and nothing else; nothing is stored, scored or counted.
+    """
+
+    async def stream(
+        self,
+        requests: AsyncIterator[ingest_pb2.AgentMessage],
+        context: grpc.aio.ServicerContext[ingest_pb2.AgentMessage, ingest_pb2.ServerMessage],
+    ) -> AsyncIterator[ingest_pb2.ServerMessage]:
+        """Hello → Welcome (nothing committed), then one Ack per FrameBatch."""
+        asset = ""
+        async for message in requests:
+            if message.WhichOneof("kind") == "hello":
+                asset = message.hello.assets[0]
+                yield ingest_pb2.ServerMessage(
+                    welcome=ingest_pb2.Welcome(
+                        protocol_version=message.hello.protocol_version,
+                        max_message_bytes=_BARE_MESSAGE_BYTES,
+                    )
+                )
+                continue
+            frames = message.batch.frames
+            finite = all(
+                bool(np.isfinite(np.frombuffer(f.samples, dtype="<f4")).all()) for f in frames
+            )
+            last = frames[-1].sequence if frames and finite else 0
+            yield ingest_pb2.ServerMessage(
+                ack=ingest_pb2.Ack(
+                    committed=[
+                        ingest_pb2.AssetPosition(
+                            asset=asset, has_committed=bool(frames), committed_sequence=last
+                        )
+                    ]
+                )
+            )
+
+
+async def _serve_bare(ready: asyncio.Future[int], stop: asyncio.Event) -> None:
+    server = grpc.aio.server(
+        options=[
+            ("grpc.max_receive_message_length", _BARE_MESSAGE_BYTES),
+            ("grpc.max_send_message_length", _BARE_MESSAGE_BYTES),
+        ]
+    )
+    handler = grpc.stream_stream_rpc_method_handler(
+        _BareIngest().stream,
+        request_deserializer=ingest_pb2.AgentMessage.FromString,
+        response_serializer=ingest_pb2.ServerMessage.SerializeToString,
+    )
+    service, method = _STREAM_METHOD.rsplit("/", 1)
+    server.add_generic_rpc_handlers(
+        (grpc.method_handlers_generic_handler(service.lstrip("/"), {method: handler}),)
+    )
+    port = server.add_insecure_port("127.0.0.1:0")
+    await server.start()
+    ready.set_result(port)
+    await stop.wait()
+    await server.stop(grace=1.0)
+
+
+def _run_bare() -> int:
+    """Serve `_BareIngest` on an event loop thread until ``stop`` on stdin."""
+    loop = asyncio.new_event_loop()
+    ready: asyncio.Future[int] = loop.create_future()
+    stop = asyncio.Event()
+    thread = threading.Thread(
+        target=loop.run_until_complete, args=(_serve_bare(ready, stop),), daemon=True
+    )
+    started = time.perf_counter()
+    thread.start()
+    port = asyncio.run_coroutine_threadsafe(_wait(ready), loop).result(timeout=60)
+    line = {"grpc_port": port, "metrics_port": 0, "start_seconds": time.perf_counter() - started}
+    print(json.dumps(line), flush=True)
+    for text in sys.stdin:
+        if text.strip() == "stop":
+            break
+    loop.call_soon_threadsafe(stop.set)
+    thread.join(timeout=_STOP_TIMEOUT_SECONDS)
+    print(json.dumps({"stopped": True}), flush=True)
+    return 0
+
+
+async def _wait(ready: asyncio.Future[int]) -> int:
+    return await ready
+
+
 def main(argv: list[str] | None = None) -> int:
     """Serve until ``stop`` on stdin; print the ports first and ``stopped`` last."""
     parser = argparse.ArgumentParser(description="The gearwatch server under benchmark.")
@@ -96,9 +203,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-workers", type=int, default=64)
     parser.add_argument("--cpu", type=int, default=None)
     parser.add_argument("--profile", type=Path, default=None)
+    parser.add_argument("--bare", action="store_true", help="a bare grpc.aio decode-and-ack server")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     pin_to_cpu(args.cpu)
+    if args.bare:
+        return _run_bare()
     profiles = _ThreadProfiles() if args.profile is not None else None
     app = ServerApp(server_config(args.state, args.pipeline, args.max_workers), host=plugin_host())
     started = time.perf_counter()
@@ -112,11 +222,26 @@ def main(argv: list[str] | None = None) -> int:
     for line in sys.stdin:
         if line.strip() == "stop":
             break
+    writes = _write_stats(app)
     app.stop(grace=5.0)
     if profiles is not None:
         profiles.dump(args.profile)
-    print(json.dumps({"stopped": True}), flush=True)
+    print(json.dumps({"stopped": True, **writes}), flush=True)
     return 0
+
+
+def _write_stats(app: ServerApp) -> dict[str, int]:
+    """Transactions and records the store committed (how many assets shared each fsync)."""
+    store = getattr(app, "_store", None)
+    stats = getattr(store, "write_stats", None)
+    if stats is None:
+        return {}
+    written = stats()
+    return {
+        "transactions": written.transactions,
+        "records": written.records,
+        "state_bytes": written.state_bytes,
+    }
 
 
 def _read_line(stream: IO[bytes], deadline: float) -> str:
@@ -152,6 +277,9 @@ class ServerProcess:
         The one CPU the server may run on (None: any).
     profile : Path or None
         Where the merged pstats go at stop; None runs without profiling.
+    bare : bool
+        Serve the bare ``grpc.aio`` decode-and-ack baseline instead of
+        gearwatch (``state`` and ``pipeline`` are then ignored).
     """
 
     def __init__(
@@ -163,9 +291,12 @@ class ServerProcess:
         max_workers: int = 64,
         cpu: int | None = None,
         profile: Path | None = None,
+        bare: bool = False,
     ) -> None:
         self.command = [sys.executable, __file__, "--state", str(state), "--pipeline", pipeline]
         self.command += ["--max-workers", str(max_workers)]
+        if bare:
+            self.command.append("--bare")
         if cpu is not None:
             self.command += ["--cpu", str(cpu)]
         if profile is not None:
@@ -176,6 +307,8 @@ class ServerProcess:
         self.grpc_target = ""
         self.metrics_url = ""
         self.start_seconds = 0.0
+        self.stopped: dict[str, Any] = {}
+        """The server's last line: ``stopped``, and its store's transactions and records."""
 
     @property
     def pid(self) -> int:
@@ -228,7 +361,9 @@ class ServerProcess:
         try:
             proc.stdin.write(b"stop\n")
             proc.stdin.close()
-            _read_line(proc.stdout, time.monotonic() + _STOP_TIMEOUT_SECONDS)
+            self.stopped = json.loads(
+                _read_line(proc.stdout, time.monotonic() + _STOP_TIMEOUT_SECONDS)
+            )
             proc.wait(timeout=_STOP_TIMEOUT_SECONDS)
         finally:
             self._kill()

@@ -11,6 +11,18 @@ and the records per transaction (the group commit: one fsync each).
 schema 2 did (`AssetState.to_json`, one row per commit). Measured for the
 default pipeline, the optimal filter alone and the no-op pipeline.
 **Target**: ≤ 2 kB per asset and batch in the default pipeline (issue #12).
+
+What the default pipeline's detectors add is the figure less the no-op
+pipeline's (the server's own row): ``detector_bytes_per_asset_batch``. Most
+of it is ``gear_health``'s sum of the window in progress (1,200 float64, 12.8
+kB packed), which a restart needs to continue exactly and which is empty only
+when a batch ends on a window boundary (every 16 revolutions the detector has
+seen, counted from the first; a revolution the sensor-fault screen keeps
+from it shifts the boundaries, as two ``missed_pulse`` revolutions of the
+first batch do here). ``at_window_end`` measures the default pipeline again
+after feeding each asset (unmeasured) to the end of its window in progress,
+so that every batch ends on a boundary: the detectors then add their rows
+alone.
 """
 
 from __future__ import annotations
@@ -39,28 +51,61 @@ STREAMS = 8
 PIPELINES = ("all", "optimal_filter", "noop")
 
 
-def _feed(ingest: Ingest, assets: Sequence[str], pool: NDArray[np.float64], batches: int) -> None:
+def _feed(
+    ingest: Ingest,
+    assets: Sequence[str],
+    pool: NDArray[np.float64],
+    batches: int,
+    block: int = BLOCK,
+) -> None:
     """Each asset of ``assets`` takes ``batches`` blocks, in turn, like one agent stream."""
     position = {a: (ingest.open_assets([a])[a] or 0) + 1 for a in assets}
     for b in range(batches):
-        rows = pool[(b * BLOCK) % (len(pool) - BLOCK) :][:BLOCK]
+        rows = pool[(b * block) % (len(pool) - block) :][:block]
         for asset in assets:
             now = time.time()
             first = position[asset]
             frames = [ValidFrame(asset, first + i, now, 1000.0, row) for i, row in enumerate(rows)]
             ingest.apply(asset, frames)
-            position[asset] = first + BLOCK
+            position[asset] = first + block
 
 
-def _measure(pipeline: str, count: int, batches: int, workdir: Path) -> dict[str, Any]:
+def _to_window_end(store: SqliteStateStore, asset: str) -> int:
+    """Revolutions ``asset``'s ``gear_health`` needs to end its window (16: it is at an end)."""
+    record = store.load(asset)
+    assert record is not None and record.state is not None
+    slot = record.state.slot("gear_health")
+    assert slot is not None
+    stream = slot.detector_state["model"]["stream"]
+    averaging = stream["block"]["averager"] if stream["block"] else stream["averager"]
+    return BLOCK - int(averaging["seen"]) % BLOCK or BLOCK
+
+
+def _measure(
+    pipeline: str, count: int, batches: int, workdir: Path, lead: bool = False
+) -> dict[str, Any]:
+    """Bytes per asset and batch of ``pipeline``.
+
+    With ``lead``, each asset is first fed (unmeasured) to the end of its
+    ``gear_health`` window in progress.
+    """
     names = asset_names(count)
-    path = workdir / f"commit-{pipeline}.sqlite"
+    path = workdir / f"commit-{pipeline}-{lead}.sqlite"
     seed_store(path, pipeline, names)
     pool = revolutions(BLOCK * (batches + 1), seed=3).astype(np.float64)
     with SqliteStateStore(path, exclusive=True) as store:
         ingest = Ingest(
             server_config(path, pipeline), store, ServerMetrics(CollectorRegistry()), plugin_host()
         )
+        for asset in names if lead else ():
+            # the sensor-fault screen may keep revolutions from the detectors (the first
+            # after a restart, here): one batch first, then feed until the window ends
+            _feed(ingest, [asset], pool, 1)
+            for _ in range(4):
+                missing = _to_window_end(store, asset)
+                if missing == BLOCK:
+                    break
+                _feed(ingest, [asset], pool, 1, block=missing)
         before = store.write_stats()
         started = time.process_time()
         shares = [names[i::STREAMS] for i in range(STREAMS)]
@@ -91,9 +136,16 @@ def run(*, quick: bool, workdir: Path) -> dict[str, Any]:
     """Bytes per asset and batch and records per fsync, for each pipeline."""
     count, batches = (16, 3) if quick else (64, 8)
     results = {p: _measure(p, count, batches, workdir) for p in PIPELINES}
+    at_window_end = _measure("all", count, batches, workdir, lead=True)
     written = results["all"]["bytes_per_asset_batch"]
+    server = results["noop"]["bytes_per_asset_batch"]
     return {
         "pipelines": results,
+        "at_window_end": at_window_end,
+        "detector_bytes_per_asset_batch": {
+            "as_fed": written - server,
+            "at_window_end": at_window_end["bytes_per_asset_batch"] - server,
+        },
         "target_bytes": TARGET_BYTES,
         "target_met": written <= TARGET_BYTES,
     }

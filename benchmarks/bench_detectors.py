@@ -13,6 +13,14 @@ revolution. It is `gearwatch.plugins.optimal_filter.exact_residuals`, the
 project's reference implementation, run on the model the detector identified,
 so both compute the same σ_r²; the benchmark checks that they agree once the
 exact filter's gain has converged, so the ratio compares equal work.
+
+**The default pipeline's budget** (issue #12): the whole server must serve
+20,000 revolutions per CPU second, 50 µs a revolution for everything, of which
+`PIPELINE_BUDGET_US` for the detectors. ``pipelines`` runs the detectors of
+`DEFAULT_PIPELINE` (with its parameters: ``gear_health`` with ``teeth: auto``)
+on each block in turn, as the server does, in blocks of 16 and of 8 (the
+agent's batch at 1000 rpm), against the previous default (optimal_filter,
+kurtosis, cepstrum, gear_health) in the same run.
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ from gearwatch.plugins.optimal_filter import (
     companion_form,
     exact_residuals,
 )
+from gearwatch.server.pipeline_config import DEFAULT_PIPELINE, DetectorSpec
 
 __all__ = ["run"]
 
@@ -47,6 +56,19 @@ TARGET_RATIO = 1000.0
 
 _LEARN = 64
 _MONITOR = 256
+
+PIPELINE_BUDGET_US = 25.0
+"""µs a revolution the default pipeline's detectors may take, at blocks of 16, on one core."""
+
+PIPELINE_BLOCKS = (16, 8)
+
+PREVIOUS_DEFAULT = (
+    DetectorSpec("optimal_filter", "optimal_filter"),
+    DetectorSpec("kurtosis", "kurtosis"),
+    DetectorSpec("cepstrum", "cepstrum"),
+    DetectorSpec("gear_health", "gear_health"),
+)
+"""The default pipeline before issue #12: the same-run baseline of ``pipelines``."""
 
 
 def _rate(step: Callable[[], int], seconds: float, *, warm: bool = True) -> float:
@@ -90,6 +112,52 @@ def _scorer(detector: Detector, monitor: NDArray[np.float64]) -> Callable[[], in
         return len(blocks) * BLOCK
 
     return step
+
+
+def _pipeline(specs: tuple[DetectorSpec, ...], learn: NDArray[np.float64]) -> list[Detector]:
+    """The detectors of ``specs`` with their own parameters, learned on ``learn``."""
+    detectors = []
+    for spec in specs:
+        detector = plugin_host().create(spec.plugin, dict(spec.params))
+        detector.learn(learn)
+        detector.finish_learning()
+        detectors.append(detector)
+    return detectors
+
+
+def _pipeline_scorer(
+    detectors: list[Detector], monitor: NDArray[np.float64], block: int
+) -> Callable[[], int]:
+    """Every detector scores each ``block``-revolution block in turn, as the server runs them."""
+    blocks = [monitor[i : i + block] for i in range(0, monitor.shape[0], block)]
+
+    def step() -> int:
+        for rows in blocks:
+            for detector in detectors:
+                detector.score(rows)
+        return len(blocks) * block
+
+    return step
+
+
+def _pipelines(
+    learn: NDArray[np.float64], monitor: NDArray[np.float64], seconds: float, repeats: int
+) -> dict[str, Any]:
+    """µs a revolution of the default pipeline's detectors and of the previous default."""
+    out: dict[str, Any] = {}
+    for name, specs in (("default", DEFAULT_PIPELINE.detectors), ("previous", PREVIOUS_DEFAULT)):
+        detectors = _pipeline(specs, learn)
+        figures: dict[str, Any] = {"detectors": [spec.name for spec in specs]}
+        for block in PIPELINE_BLOCKS:
+            step = _pipeline_scorer(detectors, monitor, block)
+            rate = statistics.median(_rate(step, seconds) for _ in range(repeats))
+            figures[f"us_per_revolution_block_{block}"] = 1e6 / rate
+        out[name] = figures
+    default = out["default"]["us_per_revolution_block_16"]
+    out["budget_us_per_revolution"] = PIPELINE_BUDGET_US
+    out["target_met"] = default <= PIPELINE_BUDGET_US
+    out["previous_vs_default"] = out["previous"]["us_per_revolution_block_16"] / default
+    return out
 
 
 def _state_space(detector: Detector) -> tuple[ARModel, StateSpace]:
@@ -148,6 +216,7 @@ def run(*, quick: bool, cpu: int | None) -> dict[str, Any]:
             loop_step = _loop_scorer(model, ss, loop_block)
             rates["kalman_loop"].append(_rate(loop_step, 0.0, warm=False))
         agreement = _agreement(detectors["optimal_filter"], model, ss, loop_block)
+        pipelines = _pipelines(learn, monitor, seconds, repeats)
     median = {name: statistics.median(values) for name, values in rates.items()}
     loop = median["kalman_loop"]
     out.update(
@@ -159,6 +228,7 @@ def run(*, quick: bool, cpu: int | None) -> dict[str, Any]:
             "ratio_vs_kalman_loop": {name: median[name] / loop for name in DETECTORS},
             "loop_vs_filter_max_relative_difference": agreement,
             "target_ratio": TARGET_RATIO,
+            "pipelines": pipelines,
             "load_average_after": load_average(),
         }
     )

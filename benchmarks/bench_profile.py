@@ -27,33 +27,50 @@ from _server_process import ServerProcess
 
 __all__ = ["BUCKETS", "run"]
 
-BUCKETS: dict[str, tuple[str, str]] = {
-    "detector optimal_filter (score)": ("optimal_filter/detector.py", "score_block"),
-    "detector kurtosis (score)": ("kurtosis.py", "score_block"),
-    "detector cepstrum (score)": ("cepstrum.py", "score_block"),
-    "detectors: every score() (the three above + base-class checks)": ("plugins/base.py", "score"),
-    "pipeline: sensor-fault screen (before the detectors)": ("server/sensor_faults.py", "screen"),
-    "pipeline: process (screen + all detectors)": ("server/pipeline.py", "process"),
-    "detectors: save_state": ("server/pipeline.py", "save_state"),
-    "store: commit (JSON + SQLite + fsync)": ("server/store.py", "commit"),
-    "store: JSON encoding of the state": ("server/store.py", "_encode_state"),
-    "results board: record": ("server/metrics.py", "record"),
-    "ingest: apply (pipeline + state + commit + board)": ("server/ingest.py", "apply"),
-    "frames: validate and decode": ("server/frames.py", "check"),
-    "servicer: one batch (decode + apply + ack)": ("server/grpc_service.py", "_batch"),
+BUCKETS: dict[str, tuple[tuple[str, str], ...]] = {
+    "detector optimal_filter (score)": (("optimal_filter/detector.py", "score_block"),),
+    "detector kurtosis (score)": (("kurtosis.py", "score_block"),),
+    "detector cepstrum (score)": (("cepstrum.py", "score_block"),),
+    "detectors: every score() (the three above + base-class checks)": (
+        ("plugins/base.py", "score"),
+    ),
+    "pipeline: sensor-fault screen (before the detectors)": (
+        ("server/sensor_faults/screen.py", "screen"),
+    ),
+    "  sensor faults: flat-line and clipping checks": (
+        ("server/sensor_faults/screen.py", "static_faults"),
+    ),
+    "  sensor faults: encoder-slip tracker": (("server/sensor_faults/encoder_slip.py", "observe"),),
+    "pipeline: process (screen + all detectors)": (("server/pipeline.py", "process"),),
+    "detectors: save_state": (("server/pipeline.py", "save_state"),),
+    "store: commit (encoding + SQLite + fsync)": (("server/store.py", "commit"),),
+    "store: encoding of the state": (("server/store_rows.py", "_encode_state"),),
+    "store: one transaction (SQLite + fsync)": (("server/store.py", "_write_group"),),
+    "results board: record": (("server/metrics_board.py", "record"),),
+    "evidence: observe": (("server/evidence.py", "observe"),),
+    "ingest: apply (pipeline + state + commit + board)": (("server/ingest.py", "apply"),),
+    "frames: validate and decode": (("server/frames.py", "check_batch"),),
+    "servicer: one batch (decode + apply + ack)": (
+        ("server/grpc_service.py", "_batch"),
+        ("server/ingest_stream.py", "_batch"),
+    ),
 }
-"""Label → (file suffix, function) whose cumulative time the bucket reports."""
+"""Label → the (file suffix, function) pairs whose cumulative time the bucket reports.
+
+A bucket lists each place its function has lived (the servicer's batch moved
+to ``ingest_stream.py`` with the ``grpc.aio`` server), so it reads either tree.
+"""
 
 _TOP = 30
 
 
-def _cumulative(stats: pstats.Stats, suffix: str, function: str) -> float:
+def _cumulative(stats: pstats.Stats, places: tuple[tuple[str, str], ...]) -> float:
     table: dict[tuple[str, int, str], tuple[Any, ...]] = stats.stats  # type: ignore[attr-defined]
     return float(
         sum(
             row[3]
             for (filename, _, name), row in table.items()
-            if name == function and filename.endswith(suffix)
+            if any(name == function and filename.endswith(suffix) for suffix, function in places)
         )
     )
 
@@ -98,7 +115,7 @@ def run(
         total_cpu = server.cpu_seconds()
     stats = pstats.Stats(str(_write_pstats(raw)))
     profiled = _total(stats)
-    buckets = {label: _cumulative(stats, *where) for label, where in BUCKETS.items()}
+    buckets = {label: _cumulative(stats, where) for label, where in BUCKETS.items()}
     shares = {label: seconds / profiled for label, seconds in buckets.items()}
     header = (
         f"gearwatch server profile: pipeline {pipeline}, {batch} revolutions per message, "

@@ -12,23 +12,37 @@ thread per stream), and at the end of the saturated window (adding what is
 queued: one 16-revolution message per stream, received or being processed).
 The plot (``scaling.png``) shows throughput and memory against the fleet
 size, with the targets.
+
+`start` measures the start alone for 1,000 and 5,000 restored assets: the
+server process's ``ServerApp.start`` (its ``start_seconds``), and in the same
+run, in this process on the same store, the two ways of serving a stored
+fleet: restoring every asset's pipelines from its whole record (what a start
+did before, `ServedAssets.get` of each) and serving it from its rows'
+summaries (`ServedAssets.open_stored`, detectors restored on first use).
 """
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
-from _fleet import asset_names, revolutions, seed_store
+from _fleet import asset_names, plugin_host, revolutions, seed_store, server_config
 from _loadgen import Load, run_load, summary
 from _machine import load_average, pinned
 from _server_process import ServerProcess
+from prometheus_client import CollectorRegistry
 
-__all__ = ["plot", "run"]
+from gearwatch.server.metrics import ServerMetrics
+from gearwatch.server.served_assets import ServedAssets
+from gearwatch.server.store import SqliteStateStore
+
+__all__ = ["TARGET_START_SECONDS", "plot", "run", "start"]
 
 BATCH = 16
 TARGET_REVOLUTIONS = 33_000.0
 TARGET_BYTES = 50_000.0
+TARGET_START_SECONDS = 1.0
 
 
 def _point(
@@ -97,7 +111,67 @@ def run(*, quick: bool, workdir: Path, cpus: tuple[int | None, int | None]) -> d
         n = p["assets"]
         for key in ("restored", "connected", "streaming"):
             p[f"rss_{key}_bytes_per_asset"] = (p[f"rss_{key}_bytes"] - empty) / n
-    return {"batch": BATCH, "empty_server_rss_bytes": empty, "points": points}
+    return {
+        "batch": BATCH,
+        "empty_server_rss_bytes": empty,
+        "points": points,
+        "start": start(quick=quick, workdir=workdir, cpu=cpus[0]),
+    }
+
+
+def _served(state: Path) -> tuple[ServedAssets, SqliteStateStore]:
+    store = SqliteStateStore(state)
+    config = server_config(state, "all")
+    return ServedAssets(config, store, ServerMetrics(CollectorRegistry()), plugin_host()), store
+
+
+def _whole_restore_seconds(state: Path, names: list[str]) -> float:
+    """Seconds to restore every asset's pipelines from its whole record (the start before)."""
+    served, store = _served(state)
+    try:
+        started = time.perf_counter()
+        for name in names:
+            served.get(name)
+        return time.perf_counter() - started
+    finally:
+        store.close()
+
+
+def _summary_start_seconds(state: Path) -> float | None:
+    """Seconds to serve the fleet from its rows' summaries (None: the store cannot give them)."""
+    served, store = _served(state)
+    try:
+        load_summaries = getattr(store, "load_summaries", None)
+        if load_summaries is None:
+            return None
+        started = time.perf_counter()
+        served.open_stored(load_summaries(), configured=())
+        return time.perf_counter() - started
+    finally:
+        store.close()
+
+
+def start(*, quick: bool, workdir: Path, cpu: int | None = None) -> dict[str, Any]:
+    """The start with 1,000 and 5,000 restored assets: the server's, and both paths in-process."""
+    points = []
+    for count in (100, 500) if quick else (1000, 5000):
+        names = asset_names(count)
+        state = workdir / f"start-{count}.sqlite"
+        seed_store(state, "all", names)
+        log = workdir / f"start-{count}.log"
+        with ServerProcess(state, "all", log=log, cpu=cpu) as server:
+            server_start = server.start_seconds
+        points.append(
+            {
+                "assets": count,
+                "server_start_seconds": server_start,
+                "whole_restore_seconds": _whole_restore_seconds(state, names),
+                "summary_start_seconds": _summary_start_seconds(state),
+                "load_average": load_average(),
+            }
+        )
+        state.unlink()
+    return {"target_seconds": TARGET_START_SECONDS, "points": points}
 
 
 def plot(result: dict[str, Any], path: Path) -> None:

@@ -9,12 +9,18 @@ by the CPU seconds the server process used in that window (every thread, from
 on the machine. The wall-clock rate is reported beside it.
 
 Every configuration is measured in the same run, the repeats interleaved
-across configurations, against two baselines: the
+across configurations, against three baselines: the
 same server whose pipeline is the no-op detector (what transport, decoding,
-commit and bookkeeping cost without any detector) and the optimal filter
-alone; and each pipeline at 1, 16 and 64 revolutions per message, with 1 as
-the baseline of batching. From the no-op server at 1 and 64 revolutions per
-message the fixed cost per message and the cost per revolution are solved
+commit and bookkeeping cost without any detector), the optimal filter
+alone, and a bare ``grpc.aio`` server on the same wire that only decodes each
+batch (one ``frombuffer`` per frame) and acks it (`_server_process._BareIngest`:
+what Python gRPC and protobuf cost, the floor of any Python server); and each
+pipeline at 1, 16 and 64 revolutions per message, with 1 as the baseline of
+batching. Issue #12 asks of the default pipeline at 16 revolutions per
+message ≥ 20,000 revolutions per CPU second, ≥ 0.8× the no-op server and
+≥ 0.25× the bare server (`ISSUE_12`); the ratios at 16 and 64 are reported.
+From the no-op server at 1 and 64 revolutions per message the fixed cost per
+message and the cost per revolution are solved
 (cost(b) = message / b + revolution), which says where batching stops helping.
 """
 
@@ -30,12 +36,17 @@ from _loadgen import Load, run_load, summary
 from _machine import load_average, pinned
 from _server_process import ServerProcess
 
-__all__ = ["TARGET", "run"]
+__all__ = ["ISSUE_12", "TARGET", "run"]
 
 TARGET = 33_000.0
 """Revolutions per second on one core with the default pipeline (2,000 gearboxes at 20 kHz)."""
 
+ISSUE_12 = {"revolutions_per_cpu_second": 20_000.0, "vs_noop": 0.8, "vs_bare": 0.25}
+"""What issue #12 asks of the default pipeline at 16 revolutions per message."""
+
 PIPELINES = ("noop", "optimal_filter", "all")
+BARE = "bare"
+"""The bare ``grpc.aio`` decode-and-ack server, measured like a pipeline."""
 BATCHES = (1, 16, 64)
 
 
@@ -67,6 +78,15 @@ def _measure(
             servers[pipeline] = stack.enter_context(
                 ServerProcess(state, pipeline, log=log, cpu=server_cpu)
             )
+        servers[BARE] = stack.enter_context(
+            ServerProcess(
+                workdir / "throughput-bare.unused",
+                "noop",
+                log=workdir / "throughput-bare.log",
+                cpu=server_cpu,
+                bare=True,
+            )
+        )
         stack.enter_context(pinned(agent_cpu))
         for repeat in range(repeats):
             for pipeline, server in servers.items():
@@ -85,7 +105,7 @@ def _measure(
 def _medians(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
     keys = ("revolutions_per_cpu_second", "revolutions_per_second", "server_cpu_utilisation")
     out: dict[str, dict[str, dict[str, float]]] = {}
-    for pipeline in PIPELINES:
+    for pipeline in (*PIPELINES, BARE):
         for batch in BATCHES:
             rows = [r for r in runs if r["pipeline"] == pipeline and r["batch"] == batch]
             if rows:
@@ -114,6 +134,30 @@ def _costs(medians: dict[str, dict[str, dict[str, float]]]) -> dict[str, float]:
     }
 
 
+def _issue_12(rate: dict[str, dict[str, float]]) -> dict[str, Any]:
+    """The default pipeline at 16 and 64 rev/msg against issue #12's three bars, same run."""
+    out: dict[str, Any] = {"asked_at_16": ISSUE_12}
+    for batch in ("16", "64"):
+        all_, noop, bare = rate["all"][batch], rate["noop"][batch], rate[BARE][batch]
+        out[batch] = {
+            "all_revolutions_per_cpu_second": all_,
+            "noop_revolutions_per_cpu_second": noop,
+            "bare_revolutions_per_cpu_second": bare,
+            "all_vs_noop": all_ / noop,
+            "all_vs_bare": all_ / bare,
+            "all_us_per_revolution": 1e6 / all_,
+            "noop_us_per_revolution": 1e6 / noop,
+            "bare_us_per_revolution": 1e6 / bare,
+        }
+    at_16 = out["16"]
+    out["met_at_16"] = (
+        at_16["all_revolutions_per_cpu_second"] >= ISSUE_12["revolutions_per_cpu_second"]
+        and at_16["all_vs_noop"] >= ISSUE_12["vs_noop"]
+        and at_16["all_vs_bare"] >= ISSUE_12["vs_bare"]
+    )
+    return out
+
+
 def run(*, quick: bool, workdir: Path, cpus: tuple[int | None, int | None]) -> dict[str, Any]:
     """Every pipeline at every batch size; medians, ratios to the baselines, target check."""
     assets, repeats, warmup, duration = (2, 1, 0.3, 1.0) if quick else (8, 3, 0.7, 3.0)
@@ -126,6 +170,7 @@ def run(*, quick: bool, workdir: Path, cpus: tuple[int | None, int | None]) -> d
     }
     best = max(rate["all"].values())
     return {
+        "issue_12": _issue_12(rate),
         "assets": assets,
         "messages_in_flight_per_stream": 4,
         "server_cpu": cpus[0],
@@ -137,6 +182,8 @@ def run(*, quick: bool, workdir: Path, cpus: tuple[int | None, int | None]) -> d
         "ratio_all_vs_optimal_filter": {
             b: rate["all"][b] / rate["optimal_filter"][b] for b in rate["all"]
         },
+        "ratio_all_vs_bare": {b: rate["all"][b] / rate[BARE][b] for b in rate["all"]},
+        "ratio_noop_vs_bare": {b: rate["noop"][b] / rate[BARE][b] for b in rate["noop"]},
         "ratio_vs_1_per_message": {
             p: {b: r[b] / r["1"] for b in r if b != "1"} for p, r in rate.items()
         },

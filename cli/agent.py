@@ -415,6 +415,8 @@ def run(args: argparse.Namespace) -> int:
         security=security,
         store=store,
         summary_interval_seconds=config.summary_interval_seconds,
+        heartbeat_seconds=config.heartbeat_seconds,
+        ack_timeout_seconds=config.ack_timeout_seconds,
     )
     try:
         with _signals(client):

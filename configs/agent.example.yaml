@@ -115,6 +115,19 @@ connect_timeout_seconds: 30
 # frames of one reason.
 summary_interval_seconds: 60
 
+# Behind a load balancer (HAProxy, nginx): with nothing sent for this many
+# seconds the agent sends an empty batch, so the proxy's idle timeout (HAProxy's
+# `timeout client` / `timeout server`, 50 s in its example configuration) never
+# cuts a quiet stream. Keep it well below the proxy's timeouts. null: never.
+heartbeat_seconds: 10
+
+# A stream whose oldest batch or heartbeat has waited this long for the server's
+# acknowledgement is given up: the agent reconnects and resends what the server
+# did not commit (a replica that hung behind a proxy keeps the stream open but
+# acknowledges nothing). Keep it above the server's worst batch: 6 times its 5 s
+# detector deadline by default. null: wait for ever.
+ack_timeout_seconds: 30
+
 # TLS to the server (example; absent: plaintext). `ca` is the CA the server's
 # certificate must chain to (absent: the system's roots; `tls: {}` for those
 # alone); `cert` and `key` are this agent's certificate for a server that

@@ -13,13 +13,14 @@ grpc:
   # Address to listen on. 127.0.0.1 accepts local agents only; use 0.0.0.0
   # (or [::]) to accept agents from the network.
   listen: "127.0.0.1:50051"
-  # Threads serving RPCs (at least 5). Each open agent stream holds one for
-  # its life, and 4 are kept back so health checks and admin calls still
-  # answer when every stream slot is taken.
-  max_workers: 64
   # Concurrent agent streams; an agent beyond the limit gets
-  # RESOURCE_EXHAUSTED at once. 1 to max_workers - 4; left out (or null),
-  # it is max_workers - 4.
+  # RESOURCE_EXHAUSTED at once (counted too_many_streams). A stream holds no
+  # thread (the server is grpc.aio): the budget is memory, about 46 kB
+  # of server RSS per open stream, so the default 2,000 is about 92 MB.
+  # 1 to admission.max_assets (every admitted stream holds an asset of its
+  # own); left out (or null), it is admission.max_assets.
+  # (grpc.max_workers, the thread count of earlier versions, is still read
+  # but ignored, with a warning.)
   max_streams: null
   # Largest message accepted or sent, in bytes (at least 1024). 16 MiB holds
   # a batch of 16 revolutions of 262,144 float32 samples.
@@ -120,9 +121,12 @@ default_pipeline:
   # The shipped GearToothFault alert pages on optimal_filter and gear_health.
   detectors:
     - optimal_filter
-    - kurtosis
-    - cepstrum
     - gear_health
+    # The paper's baselines, for comparison only (the shipped rules never page on
+    # them; the two cost as much again per revolution as the two above, and the
+    # cepstrum commits a 3-revolution window with every batch): list them to run them.
+    #   - kurtosis
+    #   - cepstrum
   # Sensor-fault checks, run on every revolution before the detectors. A
   # revolution they flag (clipped, a flat line, a missed encoder pulse) is
   # neither learned nor scored, so it cannot shift a baseline or raise C_dd;

@@ -33,11 +33,11 @@ default_pipeline:
     - optimal_filter
     # or, with the paper's fixed f_m instead of max/mean of the learning scores:
     # - {name: optimal_filter, plugin: optimal_filter, params: {fm: 1.21}}
-    - kurtosis
-    - cepstrum
     # the fused TSA gear indicators (README, "Gear diagnostics"); the shipped
     # GearToothFault pages on it as on the optimal filter
     - gear_health
+    # the paper's baselines kurtosis and cepstrum are for comparison (gearwatch
+    # compare); list them here to run them live
 
 # One entry per gearbox, named like its agent (gearwatch-agent@ASSET). An empty
 # entry runs default_pipeline; keys given override it for that asset.

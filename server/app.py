@@ -17,8 +17,6 @@ from collections.abc import Iterator
 from dataclasses import replace
 from types import FrameType
 
-import grpc
-from grpc_health.v1 import health
 from prometheus_client import CollectorRegistry
 
 from gearwatch.server.audit import AuditStore, audit_path_for
@@ -26,7 +24,8 @@ from gearwatch.server.audited_admin import AuditedAdmin, peer_identity, principa
 from gearwatch.server.auth import AuthInterceptor
 from gearwatch.server.config import ConfigError, ServerConfig, UnknownAssets, split_host_port
 from gearwatch.server.detector_runner import DetectorRunner
-from gearwatch.server.grpc_service import build_grpc_server, shutdown
+from gearwatch.server.grpc_service import AioServer, build_grpc_server, shutdown
+from gearwatch.server.health import ServedHealth
 from gearwatch.server.ingest import Ingest
 from gearwatch.server.metrics import ServerMetrics
 from gearwatch.server.metrics_http import MetricsHttpServer, cannot_listen, start_metrics_http
@@ -89,7 +88,8 @@ class ServerApp:
     registry : CollectorRegistry or None
         Metrics registry; None makes a fresh one with the process collectors.
     host : PluginHost or None
-        Detector plugins; None loads the installed ones.    detector_deadline : float or None
+        Detector plugins; None loads the installed ones.
+    detector_deadline : float or None
         Seconds a batch's detector work may take before the overrunning
         detector is quarantined on that asset (`gearwatch.server.ingest.Ingest`);
         None: the configuration's ``detector_work.deadline_seconds``.
@@ -121,8 +121,8 @@ class ServerApp:
         self.ingest: Ingest | None = None
         self.grpc_port = 0
         self.metrics_port = 0
-        self._grpc: grpc.Server | None = None
-        self._health: health.HealthServicer | None = None
+        self._grpc: AioServer | None = None
+        self._health: ServedHealth | None = None
         self._http: MetricsHttpServer | None = None
         self._store: SqliteStateStore | None = None
         self._audit: AuditStore | None = None
@@ -168,7 +168,6 @@ class ServerApp:
                     self.ingest,
                     AuditedAdmin(self.ingest, self._audit, identify),
                     grpc_config.listen,
-                    max_workers=grpc_config.max_workers,
                     max_streams=grpc_config.max_streams,
                     max_message_bytes=grpc_config.max_message_bytes,
                     credentials=credentials,

@@ -1,6 +1,6 @@
 """Who is calling, and may they: identities from tokens or client certificates, checked per RPC.
 
-A `grpc.ServerInterceptor` wraps every gearwatch method. Before the servicer
+A ``grpc.aio`` server interceptor wraps every gearwatch method. Before the servicer
 runs it finds the caller's identity:
 
 * an ``authorization: Bearer <token>`` header is looked up among the token
@@ -33,10 +33,9 @@ from __future__ import annotations
 
 import logging
 import threading
-import weakref
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import AsyncIterator, Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, NoReturn
+from typing import Any, NoReturn, cast
 
 import grpc
 
@@ -57,6 +56,8 @@ _STREAM = "/{}/Stream".format(ingest_pb2.DESCRIPTOR.services_by_name["Ingest"].f
 _CERT_NAMES = ("x509_common_name", "x509_subject_alternative_name")
 
 _Metadata = Sequence[tuple[str, str | bytes]]
+_AioContext = grpc.aio.ServicerContext[Any, Any]
+_StreamBehavior = Callable[[AsyncIterator[Any], _AioContext], Awaitable[None]]
 _AuthContext = Mapping[str, Any]
 
 
@@ -139,48 +140,57 @@ def require_admin(principal: Principal, method: str) -> None:
         raise PermissionDeniedError(f"identity {principal.identity!r} may not call {method}")
 
 
-class AuthInterceptor(grpc.ServerInterceptor):  # type: ignore[type-arg]
-    """Authenticates every gearwatch RPC and authorises it (see the module docstring)."""
+class AuthInterceptor(grpc.aio.ServerInterceptor):  # type: ignore[type-arg]
+    """Authenticates every gearwatch RPC and authorises it (see the module docstring).
+
+    A ``grpc.aio`` interceptor: the Ingest stream's guard is a coroutine on
+    the event loop (its checks read memory only: token digests, the
+    certificate names); the Admin methods stay sync handlers, run with their
+    guard on the server's small unary pool.
+    """
 
     def __init__(self, auth: AuthConfig) -> None:
         self._authenticator = Authenticator(auth)
         self._on_refused: Callable[[StreamRefusal], None] = lambda reason: None
         self._lock = threading.Lock()
-        self._callers: weakref.WeakKeyDictionary[grpc.ServicerContext, Principal] = (
-            weakref.WeakKeyDictionary()
-        )
+        # Open streams' callers: added when a stream is admitted, removed when it ends.
+        self._callers: dict[int, Principal] = {}
 
     def report_refusals(self, count: Callable[[StreamRefusal], None]) -> None:
         """Call ``count`` with the reason of every stream refused here (metrics)."""
         self._on_refused = count
 
-    def identity_of(self, context: grpc.ServicerContext) -> str | None:
+    def identity_of(self, context: Any) -> str | None:
         """The identity of the stream ``context`` belongs to, once authenticated; else None."""
         with self._lock:
-            principal = self._callers.get(context)
+            principal = self._callers.get(id(context))
         return None if principal is None else principal.identity
 
-    def intercept_service(
+    async def intercept_service(  # type: ignore[override]  # None: a method nobody serves
         self,
-        continuation: Callable[[grpc.HandlerCallDetails], grpc.RpcMethodHandler[Any, Any] | None],
+        continuation: Callable[
+            [grpc.HandlerCallDetails], Awaitable[grpc.RpcMethodHandler[Any, Any] | None]
+        ],
         handler_call_details: grpc.HandlerCallDetails,
     ) -> grpc.RpcMethodHandler[Any, Any] | None:
         """The method's handler, wrapped in the checks its method needs."""
-        handler = continuation(handler_call_details)
+        handler = await continuation(handler_call_details)
         method = handler_call_details.method
         if handler is None or method.startswith(_PUBLIC_PREFIX):
             return handler
         if method == _STREAM and handler.stream_stream is not None:
             return grpc.stream_stream_rpc_method_handler(
-                self._guard_stream(handler.stream_stream),
+                # On the aio server the stream handler is a coroutine function;
+                # grpc's stubs type handlers for the sync server only.
+                self._guard_stream(cast(_StreamBehavior, handler.stream_stream)),
                 request_deserializer=handler.request_deserializer,
                 response_serializer=handler.response_serializer,
             )
         return _wrap_admin(handler, lambda context: self._admit_admin(context, method))
 
-    def _principal(self, context: grpc.ServicerContext) -> Principal:
+    def _principal(self, context: Any) -> Principal:
         return self._authenticator.authenticate(
-            context.invocation_metadata(), context.auth_context()
+            context.invocation_metadata() or (), context.auth_context()
         )
 
     def _admit_admin(self, context: grpc.ServicerContext, method: str) -> None:
@@ -188,24 +198,27 @@ class AuthInterceptor(grpc.ServerInterceptor):  # type: ignore[type-arg]
         require_admin(principal, method)
         log.info("%s: %s by %r (%s)", method, context.peer(), principal.identity, principal.method)
 
-    def _guard_stream(
-        self,
-        behavior: Callable[[Iterator[Any], grpc.ServicerContext], Iterator[Any]],
-    ) -> Callable[[Iterator[Any], grpc.ServicerContext], Iterator[Any]]:
-        def guarded(requests: Iterator[Any], context: grpc.ServicerContext) -> Iterator[Any]:
+    def _guard_stream(self, behavior: _StreamBehavior) -> _StreamBehavior:
+        async def guarded(requests: AsyncIterator[Any], context: _AioContext) -> None:
             try:
                 principal = self._principal(context)
                 routed = [
-                    _text(v) for k, v in context.invocation_metadata() if k == ASSET_METADATA_KEY
+                    _text(v)
+                    for k, v in context.invocation_metadata() or ()
+                    if k == ASSET_METADATA_KEY
                 ]
                 require_assets(principal, routed)
             except (UnauthenticatedError, PermissionDeniedError) as exc:
                 self._on_refused(_refusal(exc))
-                _refuse(context, exc, "stream")
+                await _refuse_async(context, exc, "stream")
             with self._lock:
-                self._callers[context] = principal
-            hello = _checked_hello(requests, principal, context.peer(), self._on_refused)
-            return behavior(hello, context)
+                self._callers[id(context)] = principal
+            try:
+                hello = _checked_hello(requests, principal, context.peer(), self._on_refused)
+                await behavior(hello, context)
+            finally:
+                with self._lock:
+                    del self._callers[id(context)]
 
         return guarded
 
@@ -216,14 +229,15 @@ def _refusal(exc: Exception) -> StreamRefusal:
     return StreamRefusal.PERMISSION_DENIED
 
 
-def _checked_hello(
-    requests: Iterator[ingest_pb2.AgentMessage],
+async def _checked_hello(
+    requests: AsyncIterator[ingest_pb2.AgentMessage],
     principal: Principal,
     peer: str,
     on_refused: Callable[[StreamRefusal], None],
-) -> Iterator[ingest_pb2.AgentMessage]:
+) -> AsyncIterator[ingest_pb2.AgentMessage]:
     """The stream's messages, the Hello's assets checked before the servicer reads it."""
-    first = next(requests, None)
+    messages = aiter(requests)
+    first = await anext(messages, None)
     if first is None:
         return
     if first.WhichOneof("kind") == "hello":
@@ -241,13 +255,20 @@ def _checked_hello(
             list(first.hello.assets),
         )
     yield first
-    yield from requests
+    async for message in messages:
+        yield message
 
 
 def _refuse(context: grpc.ServicerContext, exc: Exception, what: str) -> NoReturn:
     code, message = status_for(exc)
     log.warning("%s from %s refused %s: %s", what, context.peer(), code.name, message)
     context.abort(code, message)
+
+
+async def _refuse_async(context: _AioContext, exc: Exception, what: str) -> NoReturn:
+    code, message = status_for(exc)
+    log.warning("%s from %s refused %s: %s", what, context.peer(), code.name, message)
+    await context.abort(code, message)
 
 
 def _wrap_admin(

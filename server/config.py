@@ -12,6 +12,7 @@ over the file, so scripts and tests need no config file at all.
 from __future__ import annotations
 
 import enum
+import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -56,6 +57,8 @@ __all__ = [
     "split_host_port",
 ]
 
+log = logging.getLogger(__name__)
+
 DEFAULT_GRPC_LISTEN = "127.0.0.1:50051"
 DEFAULT_METRICS_LISTEN = "127.0.0.1:9109"
 DEFAULT_STATE_FILE = "gearwatch-state.sqlite"
@@ -64,8 +67,6 @@ OVERRIDE_KEYS = frozenset({"grpc_listen", "metrics_listen", "state"})
 """Keys `load_server_config` takes as overrides: the ``argparse`` dests of the CLI flags."""
 
 _MAX_INT32 = 2**31 - 1
-# Threads gearwatch.server.grpc_service keeps back from streams for health and admin calls.
-_UNARY_RESERVE = 4
 
 
 class UnknownAssets(enum.StrEnum):
@@ -79,16 +80,22 @@ class UnknownAssets(enum.StrEnum):
 class GrpcConfig:
     """The agent-facing gRPC port.
 
-    ``max_workers`` bounds the threads serving RPCs (each open agent stream
-    holds one); ``max_streams`` bounds concurrent agent streams (None: all
-    workers but the few kept for health and admin calls);
+    ``max_streams`` bounds concurrent agent streams (None: one per asset the
+    server may hold, ``admission.max_assets``). A stream holds no thread
+    (`gearwatch.server.ingest_stream`), so the cap is a number of agents,
+    budgeted by memory: ≈ 46 kB of server RSS per open idle stream and its
+    connection, measured at 1,000 (``benchmarks/bench_stream_memory.py``),
+    ≈ 92 MB at the default 2,000, beside the assets' own state;
     ``max_message_bytes`` bounds one message in either direction;
     ``hello_timeout_seconds`` is how long a new stream may take to send its
     Hello (it holds a stream slot meanwhile) before it is ended.
+    ``max_workers`` is the thread count of the former thread-per-stream
+    server: still read, so configurations in the field load, but ignored
+    (a warning says so).
     """
 
     listen: str = DEFAULT_GRPC_LISTEN
-    max_workers: int = 64
+    max_workers: int | None = None
     max_streams: int | None = None
     max_message_bytes: int = 16 * 1024 * 1024
     hello_timeout_seconds: float = 10.0
@@ -254,19 +261,29 @@ def _path(value: Any, where: str, base: Path) -> Path:
 # -- sections ------------------------------------------------------------------
 
 
-def _grpc(data: Any, where: str) -> GrpcConfig:
+def _grpc(data: Any, where: str, max_assets: int) -> GrpcConfig:
+    """The grpc section; ``max_streams`` is at most ``max_assets`` (a stream holds an asset)."""
     section = _section(
         data,
         where,
         {"listen", "max_workers", "max_streams", "max_message_bytes", "hello_timeout_seconds"},
     )
     default = GrpcConfig()
-    workers = _int(
-        section.get("max_workers", default.max_workers), f"{where}.max_workers", _UNARY_RESERVE + 1
-    )
+    workers = section.get("max_workers")
+    if workers is not None:
+        workers = _int(workers, f"{where}.max_workers", 1)
+        log.warning(
+            "%s.max_workers is deprecated and ignored: a stream no longer holds a thread; "
+            "the stream cap is grpc.max_streams (left out: admission.max_assets, %d)",
+            where,
+            max_assets,
+        )
     streams = section.get("max_streams")
     if streams is not None:
-        streams = _int(streams, f"{where}.max_streams", 1, workers - _UNARY_RESERVE)
+        # Beyond the asset cap a stream could only be refused too_many_assets.
+        streams = _int(
+            streams, f"{where}.max_streams (at most admission.max_assets)", 1, max_assets
+        )
     message_bytes = section.get("max_message_bytes", default.max_message_bytes)
     return GrpcConfig(
         listen=_listen(section.get("listen", default.listen), f"{where}.listen"),
@@ -386,8 +403,9 @@ def _parse(data: Any, source: str, base: Path) -> ServerConfig:
     top = _section(data, f"{source}: (top level)", _TOP_KEYS)
     default = parse_pipeline(top.get("default_pipeline"), f"{source}: default_pipeline")
     tls, auth = parse_grpc_security(top.get("tls"), top.get("auth"), source, base)
+    admission = _admission(top.get("admission"), f"{source}: admission")
     return ServerConfig(
-        grpc=_grpc(top.get("grpc"), f"{source}: grpc"),
+        grpc=_grpc(top.get("grpc"), f"{source}: grpc", admission.max_assets),
         metrics=_metrics(top.get("metrics"), f"{source}: metrics", base),
         state=_state(top.get("state"), f"{source}: state", base),
         default_pipeline=default,
@@ -398,7 +416,7 @@ def _parse(data: Any, source: str, base: Path) -> ServerConfig:
         tls=tls,
         auth=auth,
         detector_work=_detector_work(top.get("detector_work"), f"{source}: detector_work"),
-        admission=_admission(top.get("admission"), f"{source}: admission"),
+        admission=admission,
         asset_budget=_asset_budget(top.get("asset_budget"), f"{source}: asset_budget"),
     )
 

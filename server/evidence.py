@@ -12,6 +12,12 @@ read the plots).
 Everything here is in memory only: a restart starts with an empty ring,
 nothing of it goes to the state file, and a commit never waits on it.
 
+This module decides which flagged revolutions become records and builds
+them; the rings and their budgets are `gearwatch.server.evidence_records`,
+the score trends and theirs `gearwatch.server.evidence_trend`, the JSON
+rules both follow `gearwatch.server.evidence_json` (its names, like the
+budgets' constants, are importable from here too).
+
 The budget, per asset (per channel for an asset of several vibration
 channels: each channel's pipeline is kept under its key
 `gearwatch.server.frames.channel_key`, its records name the asset by its own
@@ -32,12 +38,25 @@ response to one ring's byte budget):
   detector, so a thousand of them cost a tenth of a core. The first flagged
   revolution after a quiet spell is always captured; the flagged ones the
   limit skips are counted (``rate_limited``);
-* per detector, a trend of `TREND_POINTS` = 512 samples of (revolution,
-  score, S_d, C_dd, learning, up to `MAX_TREND_EXTRAS` = 8 extras), one every
-  `TREND_EVERY` = 16 revolutions (the gear detectors' hop), learning included:
-  the flagged records alone would show the scores only above S_d. When it is
-  full every other sample is dropped and the spacing doubles, so it always
-  spans everything since the server started, about 28 KiB per detector.
+* per detector, a score trend (`gearwatch.server.evidence_trend`) of at
+  most `TREND_POINTS` = 512 samples, one every `TREND_EVERY` = 16
+  revolutions at first, learning included: the flagged records alone would
+  show the scores only above S_d. When it is full every other sample goes,
+  so it always spans everything since the server started (≤ 28 KiB).
+
+And for the whole server, since a fleet of 5,000 assets cannot hold 4 MiB
+(or even the trends' 112 KiB of a four-detector asset) each, and memory
+must be what the server's host has, not assets × the per-asset caps:
+
+* nothing is allocated ahead of need: an asset has no ring until its first
+  flagged record, and a trend's arrays grow as it fills;
+* the flagged records of every asset together hold at most
+  `FLEET_BYTES` = 256 MiB: over it, the oldest record of the asset holding
+  the most bytes is evicted (counted in its ``evicted``), so one alarming
+  asset cannot push out the evidence of the others;
+* the trends of every asset together are sized to `FLEET_TREND_BYTES` =
+  64 MiB, each trend growing to its share of it
+  (`gearwatch.server.evidence_trend.FleetTrends`).
 
 Without a flag, a block costs the store about 10 µs per detector (the trend
 sample and the rate-limit check; ≈ 1 µs a revolution in blocks of 10, against
@@ -55,28 +74,53 @@ revolutions rather than 256 (a replay holds far fewer revolutions).
 
 from __future__ import annotations
 
-import json
 import logging
-import math
 import threading
-from collections import deque
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from gearwatch.plugins.detector import DetectorResults, Phase
-from gearwatch.server.frames import split_channel_key
+from gearwatch.plugins.detector import Phase
+from gearwatch.server.evidence_json import (
+    SIGNIFICANT_DIGITS,
+    decode_records,
+    encode_record,
+    finite_or_none,
+    plain,
+    record_identity,
+)
+from gearwatch.server.evidence_records import (
+    FLEET_BYTES,
+    MAX_BYTES,
+    MAX_RECORD_BYTES,
+    MAX_RECORDS,
+    AssetEvidence,
+    RecordBudget,
+)
+from gearwatch.server.evidence_trend import (
+    FIRST_TREND_POINTS,
+    FLEET_TREND_BYTES,
+    MAX_TREND_EXTRAS,
+    MIN_TREND_POINTS,
+    TREND_EVERY,
+    TREND_POINTS,
+    FleetTrends,
+)
 from gearwatch.server.pipeline import AssetPipeline, DetectorSlot, Scored
 
 __all__ = [
     "CAPTURE_EVERY",
+    "FIRST_TREND_POINTS",
+    "FLEET_BYTES",
+    "FLEET_TREND_BYTES",
     "MAX_BYTES",
     "MAX_RECORDS",
     "MAX_RECORD_BYTES",
     "MAX_TREND_EXTRAS",
+    "MIN_TREND_POINTS",
     "SIGNIFICANT_DIGITS",
     "TREND_EVERY",
     "TREND_POINTS",
@@ -89,29 +133,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-MAX_RECORDS = 32
-"""Flagged records kept per asset (the most recent)."""
-
-MAX_BYTES = 4 * 1024 * 1024
-"""Encoded bytes of an asset's flagged records together."""
-
-MAX_RECORD_BYTES = 512 * 1024
-"""Encoded bytes of one record; a larger evidence payload is left out of it."""
-
 CAPTURE_EVERY = 256
 """Life revolutions between two records of one asset's detector."""
-
-TREND_EVERY = 16
-"""Life revolutions between trend samples at first (the gear detectors' default hop)."""
-
-TREND_POINTS = 512
-"""Trend samples kept per asset and detector; when full, every other one goes."""
-
-MAX_TREND_EXTRAS = 8
-"""Extra values (a detector's named per-revolution values) a trend follows, the first ones."""
-
-SIGNIFICANT_DIGITS = 7
-"""Arrays are rounded to this many digits of their largest magnitude: plots, not arithmetic."""
 
 
 class Stamped(Protocol):
@@ -126,184 +149,6 @@ class Stamped(Protocol):
     def timestamp(self) -> float:
         """When the revolution ended, Unix seconds."""
         ...
-
-
-# -- JSON --------------------------------------------------------------------------------
-
-
-def _finite(value: Any) -> float | None:
-    number = float(value)
-    return number if math.isfinite(number) else None
-
-
-def _array(values: NDArray[Any]) -> list[Any]:
-    """A numeric array as a list, rounded (`SIGNIFICANT_DIGITS`), NaN and Inf as None."""
-    if values.dtype == np.bool_:
-        return [bool(v) for v in values.ravel()]
-    if np.issubdtype(values.dtype, np.integer):
-        return [int(v) for v in values.ravel()]
-    floats = np.asarray(values, dtype=np.float64).ravel()
-    finite = np.isfinite(floats)
-    biggest = float(np.max(np.abs(floats[finite]))) if finite.any() else 0.0
-    if biggest > 0:
-        floats = np.round(floats, SIGNIFICANT_DIGITS - 1 - math.floor(math.log10(biggest)))
-    out: list[Any] = floats.tolist()
-    if not finite.all():
-        out = [v if ok else None for v, ok in zip(out, finite.tolist(), strict=True)]
-    return out
-
-
-def _numbers(items: Sequence[Any]) -> bool:
-    return bool(items) and all(
-        isinstance(v, int | float | np.number) and not isinstance(v, bool | np.bool_) for v in items
-    )
-
-
-def plain(value: Any) -> Any:
-    """``value`` as strict-JSON data: numpy arrays and scalars converted, NaN as None.
-
-    Numeric arrays (and lists of numbers) are rounded to `SIGNIFICANT_DIGITS`
-    of their largest magnitude, which halves their JSON; scalars keep full
-    precision. Raises `TypeError` for anything JSON cannot hold.
-
-    Examples
-    --------
-    >>> plain({"tsa": np.array([1.0, np.nan, 0.123456789]), "teeth": np.int64(20)})
-    {'tsa': [1.0, None, 0.123457], 'teeth': 20}
-    """
-    if value is None or isinstance(value, str | bool):
-        return value
-    if isinstance(value, np.ndarray):
-        if value.dtype.kind not in "biuf":
-            raise TypeError(f"an array of {value.dtype} is not JSON data")
-        return _array(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, int | np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        return _finite(value)
-    if isinstance(value, Mapping):
-        return {str(k): plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        if _numbers(value) and any(isinstance(v, float | np.floating) for v in value):
-            return _array(np.asarray(value, dtype=np.float64))
-        return [plain(v) for v in value]
-    raise TypeError(f"{type(value).__name__} is not JSON data")
-
-
-def encode_record(record: Mapping[str, Any]) -> bytes:
-    """A record as compact UTF-8 JSON (it must already be `plain`)."""
-    return json.dumps(record, separators=(",", ":"), allow_nan=False).encode("utf-8")
-
-
-def decode_records(records: Sequence[bytes]) -> list[dict[str, Any]]:
-    """The records of an ``Evidence`` response, as dicts."""
-    return [json.loads(r) for r in records]
-
-
-# -- what is kept per asset ---------------------------------------------------------------
-
-
-class _Trend:
-    """Samples of one detector's rows, every ``every`` life revolutions, halving when full."""
-
-    def __init__(self, plugin: str | None, extras: tuple[str, ...], every: int, points: int):
-        self.plugin = plugin
-        self.extras = extras
-        self.every = every
-        self.revolutions = np.zeros(points, dtype=np.int64)
-        # score, threshold, cdd, learning, extras...; float32 halves the memory
-        self.values = np.zeros((points, 4 + len(extras)), dtype=np.float32)
-        self.size = 0
-        self.next = 0
-
-    def add(self, lives: NDArray[np.int64], results: DetectorResults) -> None:
-        """Sample the rows at or after the next due revolution (``lives`` increase)."""
-        if int(lives[-1]) < self.next:
-            return
-        i = int(np.searchsorted(lives, self.next))
-        learning = 1.0 if results.phase is Phase.LEARNING else 0.0
-        while i < lives.shape[0]:
-            if self.size == self.revolutions.shape[0]:
-                self._halve()
-            row = [results.score[i], results.threshold, results.cdd[i], learning]
-            row += [_extra(results, name, i) for name in self.extras]
-            self.revolutions[self.size] = lives[i]
-            self.values[self.size] = row
-            self.size += 1
-            self.next = int(lives[i]) + self.every
-            i = int(np.searchsorted(lives, self.next))
-
-    def _halve(self) -> None:
-        """Keep every other sample: the spacing doubles, the span stays."""
-        kept = self.revolutions[: self.size : 2].copy()
-        values = self.values[: self.size : 2].copy()
-        self.size = kept.shape[0]
-        self.revolutions[: self.size] = kept
-        self.values[: self.size] = values
-        self.every *= 2
-
-    def record(self, asset: str, detector: str) -> dict[str, Any]:
-        """The trend as a ``"trend"`` record."""
-        v = self.values[: self.size].astype(np.float64)
-        return {
-            "type": "trend",
-            **_identity(asset),
-            "detector": detector,
-            "plugin": self.plugin,
-            "every": self.every,
-            "revolution": _array(self.revolutions[: self.size]),
-            "score": _array(v[:, 0]),
-            "threshold": _array(v[:, 1]),
-            "cdd": _array(v[:, 2].astype(np.int64)),
-            "learning": _array(v[:, 3] > 0),
-            "extras": {name: _array(v[:, 4 + k]) for k, name in enumerate(self.extras)},
-        }
-
-
-def _identity(key: str) -> dict[str, str]:
-    """The ``asset`` and ``channel`` fields of a record kept under ``key``.
-
-    The store is keyed per pipeline (`gearwatch.server.frames.channel_key`:
-    ``ASSET#CHANNEL`` for a non-default channel), but a record names the asset
-    by its own id, as operators and ``gearwatch inspect`` know it, and the
-    channel apart ("" for the default one), as the metrics do.
-    """
-    asset, channel = split_channel_key(key)
-    return {"asset": asset, "channel": channel}
-
-
-def _sequence_of(record: bytes) -> int:
-    """A flag record's sequence number, for ordering the channels' records (-1 if unknown)."""
-    sequence = json.loads(record).get("sequence")
-    return -1 if sequence is None else int(sequence)
-
-
-def _extra(results: DetectorResults, name: str, row: int) -> float:
-    values = results.extras.get(name)
-    return float("nan") if values is None else float(values[row])
-
-
-@dataclass
-class _Counts:
-    flagged: int = 0
-    captured: int = 0
-    rate_limited: int = 0
-    reduced: int = 0
-    failed: int = 0
-    evicted: int = 0
-    dropped: int = 0
-
-
-@dataclass
-class _AssetEvidence:
-    ring: deque[bytes] = field(default_factory=deque)
-    size: int = 0
-    """Encoded bytes in ``ring``."""
-    counts: _Counts = field(default_factory=_Counts)
-    next_capture: dict[str, int] = field(default_factory=dict)
-    trends: dict[str, _Trend] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -330,7 +175,9 @@ class EvidenceStore:
     """Per asset: the ring of flagged records and each detector's trend (thread-safe).
 
     Parameters are the budget (module docstring); tests and the offline
-    collector set smaller or finer ones.
+    collector set smaller or finer ones. ``fleet_bytes`` bounds the flagged
+    records of every asset together, ``fleet_trend_bytes`` is what the
+    trends of every asset are sized to.
     """
 
     def __init__(
@@ -342,6 +189,8 @@ class EvidenceStore:
         max_record_bytes: int = MAX_RECORD_BYTES,
         trend_every: int = TREND_EVERY,
         trend_points: int = TREND_POINTS,
+        fleet_bytes: int = FLEET_BYTES,
+        fleet_trend_bytes: int = FLEET_TREND_BYTES,
     ) -> None:
         for name, value in (
             ("capture_every", capture_every),
@@ -350,16 +199,69 @@ class EvidenceStore:
             ("max_record_bytes", max_record_bytes),
             ("trend_every", trend_every),
             ("trend_points", trend_points),
+            ("fleet_bytes", fleet_bytes),
+            ("fleet_trend_bytes", fleet_trend_bytes),
         ):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         if trend_points < 2:
             raise ValueError(f"trend_points must be at least 2, got {trend_points}")
-        self.capture_every, self.max_records = capture_every, max_records
-        self.max_bytes, self.max_record_bytes = max_bytes, min(max_record_bytes, max_bytes)
-        self.trend_every, self.trend_points = trend_every, trend_points
-        self._assets: dict[str, _AssetEvidence] = {}
+        self.capture_every = capture_every
+        self._records = RecordBudget(
+            max_records=max_records,
+            max_bytes=max_bytes,
+            max_record_bytes=max_record_bytes,
+            fleet_bytes=fleet_bytes,
+        )
+        self._trends = FleetTrends(
+            every=trend_every, points=trend_points, fleet_bytes=fleet_trend_bytes
+        )
+        self._assets: dict[str, AssetEvidence] = {}
         self._lock = threading.Lock()
+
+    @property
+    def max_records(self) -> int:
+        """Flagged records kept per asset."""
+        return self._records.max_records
+
+    @property
+    def max_bytes(self) -> int:
+        """Encoded bytes of an asset's flagged records together (at most ``fleet_bytes``)."""
+        return self._records.max_bytes
+
+    @property
+    def max_record_bytes(self) -> int:
+        """Encoded bytes of one record (at most ``max_bytes``)."""
+        return self._records.max_record_bytes
+
+    @property
+    def fleet_bytes(self) -> int:
+        """Encoded bytes of every asset's flagged records together."""
+        return self._records.fleet_bytes
+
+    @property
+    def trend_every(self) -> int:
+        """Life revolutions between a new trend's samples."""
+        return self._trends.every
+
+    @property
+    def trend_points(self) -> int:
+        """The most samples a trend holds."""
+        return self._trends.points
+
+    @property
+    def fleet_trend_bytes(self) -> int:
+        """The bytes every asset's trends together are sized to."""
+        return self._trends.fleet_bytes
+
+    def memory(self) -> dict[str, int]:
+        """What the store holds now, fleet-wide: ``records_bytes``, ``trend_bytes``, ``trends``."""
+        with self._lock:
+            return {
+                "records_bytes": self._records.size,
+                "trend_bytes": self._trends.bytes,
+                "trends": self._trends.count,
+            }
 
     def observe(
         self,
@@ -391,12 +293,15 @@ class EvidenceStore:
         with self._lock:  # the cheap part, for every block: trends and the rate limit
             kept = self._assets.get(asset)
             if kept is None:
-                kept = self._assets[asset] = _AssetEvidence()
+                kept = self._assets[asset] = AssetEvidence()
             for s in scored:
                 if not len(s.results):
                     continue
                 lives = _lives(s)
-                self._trend(kept, s, slots.get(s.detector)).add(lives, s.results)
+                slot = slots.get(s.detector)
+                plugin = None if slot is None else slot.plugin
+                trend = self._trends.trend(kept.trends, s.detector, s.results, plugin)
+                self._trends.add(trend, lives, s.results)
                 row = self._due(kept, s, lives)
                 if row is not None:
                     due.append((s, row, lives))
@@ -404,7 +309,7 @@ class EvidenceStore:
         for s, row, lives in due:  # evidence() and the JSON outside the store's lock
             record, outcome = self._flag(asset, slots.get(s.detector), s, row, lives, stamps)
             with self._lock:
-                self._keep(kept, record, outcome)
+                self._records.keep(kept, record, outcome, self._assets.values())
 
     def records(self, asset: str) -> list[bytes]:
         """The ``Evidence`` response of ``asset``: summary, flagged records oldest first, trends."""
@@ -423,11 +328,11 @@ class EvidenceStore:
         many its ring holds, and ``sent`` how many of them this response has.
         """
         with self._lock:
-            kept = [(key, self._assets.get(key) or _AssetEvidence()) for key in keys]
+            kept = [(key, self._assets.get(key) or AssetEvidence()) for key in keys]
             summaries = [self._summary(key, k) for key, k in kept]
             rings = [list(k.ring) for _, k in kept]
             trends = [t.record(key, name) for key, k in kept for name, t in k.trends.items()]
-        flags, sent = self._within_budget(rings)
+        flags, sent = self._records.within_budget(rings)
         for summary, count in zip(summaries, sent, strict=True):
             summary["sent"] = count
         return [
@@ -436,40 +341,9 @@ class EvidenceStore:
             *(encode_record(t) for t in trends),
         ]
 
-    def _within_budget(self, rings: Sequence[Sequence[bytes]]) -> tuple[list[bytes], list[int]]:
-        """The channels' flagged records, oldest first, newest kept within ``max_bytes``."""
-        if len(rings) == 1:
-            return list(rings[0]), [len(rings[0])]
-        tagged = [
-            (_sequence_of(record), channel, index, record)
-            for channel, ring in enumerate(rings)
-            for index, record in enumerate(ring)
-        ]
-        tagged.sort(key=lambda t: (t[0], t[1], t[2]))
-        kept: list[tuple[int, bytes]] = []
-        size = 0
-        for _, channel, _, record in reversed(tagged):
-            if size + len(record) > self.max_bytes:
-                break
-            kept.append((channel, record))
-            size += len(record)
-        kept.reverse()
-        sent = [sum(1 for c, _ in kept if c == channel) for channel in range(len(rings))]
-        return [record for _, record in kept], sent
-
     # -- the steps ---------------------------------------------------------------------------
 
-    def _trend(self, kept: _AssetEvidence, s: Scored, slot: DetectorSlot | None) -> _Trend:
-        """The detector's trend; its extras are those of its first results (missing: NaN)."""
-        trend = kept.trends.get(s.detector)
-        if trend is None:
-            names = tuple(s.results.extras)[:MAX_TREND_EXTRAS]
-            plugin = None if slot is None else slot.plugin
-            trend = _Trend(plugin, names, self.trend_every, self.trend_points)
-            kept.trends[s.detector] = trend
-        return trend
-
-    def _due(self, kept: _AssetEvidence, s: Scored, lives: NDArray[np.int64]) -> int | None:
+    def _due(self, kept: AssetEvidence, s: Scored, lives: NDArray[np.int64]) -> int | None:
         """The row to capture: the block's last flagged one, if the rate limit allows one."""
         cdd = s.results.cdd
         if s.results.phase is not Phase.MONITORING or not cdd.any():
@@ -503,19 +377,19 @@ class EvidenceStore:
         results = s.results
         life = int(lives[row])
         sequence, timestamp = stamps.of(life)
-        severity = None if results.severity is None else _finite(results.severity[row])
+        severity = None if results.severity is None else finite_or_none(results.severity[row])
         header: dict[str, Any] = {
             "type": "flag",
-            **_identity(asset),
+            **record_identity(asset),
             "detector": s.detector,
             "plugin": None if slot is None else slot.plugin,
             "revolution": life,
             "sequence": sequence,
             "timestamp": timestamp,
-            "score": _finite(results.score[row]),
-            "threshold": _finite(results.threshold),
+            "score": finite_or_none(results.score[row]),
+            "threshold": finite_or_none(results.threshold),
             "severity": severity,
-            "extras": {k: _finite(v[row]) for k, v in results.extras.items()},
+            "extras": {k: finite_or_none(v[row]) for k, v in results.extras.items()},
             "evidence_revolution": int(lives[-1]),
             "evidence": None,
             "evidence_omitted": None,
@@ -534,35 +408,19 @@ class EvidenceStore:
         )
         return encode_record(header), "reduced"
 
-    def _keep(self, kept: _AssetEvidence, record: bytes, outcome: str | None) -> None:
-        """Store ``record`` after evicting the oldest until the count and byte budgets hold."""
-        if outcome == "failed":
-            kept.counts.failed += 1
-        elif outcome == "reduced":
-            kept.counts.reduced += 1
-        if len(record) > self.max_record_bytes:
-            kept.counts.dropped += 1
-            return
-        while kept.ring and (
-            len(kept.ring) >= self.max_records or kept.size + len(record) > self.max_bytes
-        ):
-            kept.size -= len(kept.ring.popleft())
-            kept.counts.evicted += 1
-        kept.ring.append(record)
-        kept.size += len(record)
-        kept.counts.captured += 1
-
-    def _summary(self, asset: str, kept: _AssetEvidence) -> dict[str, Any]:
+    def _summary(self, asset: str, kept: AssetEvidence) -> dict[str, Any]:
         c = kept.counts
         return {
             "type": "summary",
-            **_identity(asset),
+            **record_identity(asset),
             "in_memory": True,
             "records": len(kept.ring),
             "bytes": kept.size,
             "max_records": self.max_records,
             "max_bytes": self.max_bytes,
             "max_record_bytes": self.max_record_bytes,
+            "fleet_bytes": self.fleet_bytes,
+            "fleet_trend_bytes": self.fleet_trend_bytes,
             "capture_every": self.capture_every,
             "trend_every": self.trend_every,
             "trend_points": self.trend_points,

@@ -624,9 +624,100 @@ class StreamValidator:
         self._lengths.clear()
 
     def check_batch(self, frames: Sequence[ingest_pb2.Frame]) -> list[ValidFrame | Rejection]:
-        """`check` every frame of a batch in order, their samples decoded together."""
+        """`check` every frame of a batch in order, their samples decoded together.
+
+        A batch an agent sends (one asset and channel, one length, numbered in
+        order, every value in range) is checked as a whole (`_whole_batch`):
+        per revolution, the frame-by-frame checks cost more than decoding. A
+        batch with anything to reject is checked frame by frame, so each
+        frame gets the reason `check` gives it.
+        """
+        whole = self._whole_batch(frames)
+        if whole is not None:
+            return whole
         decoded = decode_samples(frames)
         return [self.check(f, d) for f, d in zip(frames, decoded, strict=True)]
+
+    def _whole_batch(
+        self, frames: Sequence[ingest_pb2.Frame]
+    ) -> list[ValidFrame | Rejection] | None:
+        """Every frame valid, checked column by column; None if any check might fail.
+
+        Exactly the checks of `check` and `decode_frame` for a batch whose
+        every frame passes them, on columns of the batch: one asset of the
+        Hello, known, and one valid channel with room for it; one length,
+        the channel's, and 4 bytes per sample; sequence numbers rising from
+        the asset's position, each within `MAX_SEQUENCE_JUMP` of the one
+        before (the position a valid frame leaves); every sample, speed and
+        load finite; timestamps and speeds in range (the server's clock read
+        once for the batch). Samples are one ``frombuffer`` of the joined
+        bytes, each frame a read-only row of one float64 matrix.
+        """
+        if not frames:
+            return None
+        head = frames[0]
+        asset, channel, spr = head.asset, head.channel, head.samples_per_rev
+        if asset not in self._hello or asset not in self._last:
+            return None
+        if check_channel_id(channel) is not None:
+            return None
+        if not MIN_SAMPLES_PER_REV <= spr <= MAX_SAMPLES_PER_REV:
+            return None
+        if any(
+            f.asset != asset or f.channel != channel or f.samples_per_rev != spr for f in frames
+        ):
+            return None
+        key = channel_key(asset, channel)
+        if key not in self._lengths:
+            self._lengths[key] = self._samples_per_rev(key)
+        expected = self._lengths[key]
+        if expected is not None and expected != spr:
+            return None
+        data = [f.samples for f in frames]
+        nbytes = 4 * spr
+        if any(len(d) != nbytes for d in data):
+            return None
+        sequences = [f.sequence for f in frames]
+        if not self._sequences_fit(sequences, self._last[asset]):
+            return None
+        stamps = [f.timestamp_unix_nano for f in frames]
+        if min(stamps) < EARLIEST_TIMESTAMP_NS or max(stamps) / 1e9 > (
+            time.time() + MAX_CLOCK_AHEAD_SECONDS
+        ):
+            return None
+        speeds = [f.speed_rpm if f.HasField("speed_rpm") else None for f in frames]
+        loads = [f.load if f.HasField("load") else None for f in frames]
+        if any(v is not None and not 0 < v <= MAX_SPEED_RPM for v in speeds):
+            return None  # NaN fails the range too
+        if any(v is not None and not math.isfinite(v) for v in loads):
+            return None
+        raw = np.frombuffer(b"".join(data), dtype="<f4").reshape(len(frames), spr)
+        if not np.isfinite(raw).all():
+            return None
+        if self._channel_problem(asset, channel) is not None:
+            return None
+        matrix = raw.astype(np.float64)
+        matrix.flags.writeable = False
+        self._last[asset] = sequences[-1]
+        self._lengths[key] = spr
+        return [
+            ValidFrame(asset, sequence, stamp / 1e9, speed, row, load, channel)
+            for sequence, stamp, speed, row, load in zip(
+                sequences, stamps, speeds, matrix, loads, strict=True
+            )
+        ]
+
+    @staticmethod
+    def _sequences_fit(sequences: list[int], last: int | None) -> bool:
+        """True if every number is above the one before and in range of it (`sequence_problem`)."""
+        previous = last
+        for sequence in sequences:
+            if previous is not None and sequence <= previous:
+                return False
+            if sequence_problem(sequence, previous) is not None:
+                return False
+            previous = sequence
+        return True
 
     def check(
         self, frame: ingest_pb2.Frame, decoded: DecodedSamples | None = None

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import uuid
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import grpc
 
@@ -25,6 +25,7 @@ __all__ = [
     "FailedPreconditionError",
     "FramesRefusedError",
     "LengthConflictError",
+    "NoHelloError",
     "OverBudgetError",
     "PermissionDeniedError",
     "ShuttingDownError",
@@ -32,6 +33,7 @@ __all__ = [
     "TooManyStreamsError",
     "UnauthenticatedError",
     "abort_with",
+    "abort_with_async",
     "status_for",
 ]
 
@@ -43,7 +45,11 @@ class ShuttingDownError(Exception):
 
 
 class TooManyStreamsError(Exception):
-    """The server has no thread left for another stream (backpressure)."""
+    """The server holds its configured number of streams (``grpc.max_streams``): backpressure."""
+
+
+class NoHelloError(Exception):
+    """A new stream sent no Hello within the server's Hello timeout (it held a slot meanwhile)."""
 
 
 class TooManyAssetsError(Exception):
@@ -122,6 +128,8 @@ def status_for(exc: BaseException) -> tuple[grpc.StatusCode, str]:
         )
     if isinstance(exc, FailedPreconditionError):
         return grpc.StatusCode.FAILED_PRECONDITION, str(exc)
+    if isinstance(exc, NoHelloError):
+        return grpc.StatusCode.DEADLINE_EXCEEDED, str(exc)
     if isinstance(exc, ShuttingDownError):
         return grpc.StatusCode.UNAVAILABLE, "server is shutting down"
     if isinstance(exc, TooManyStreamsError | TooManyAssetsError | AssetStreamingError):
@@ -137,8 +145,8 @@ def status_for(exc: BaseException) -> tuple[grpc.StatusCode, str]:
     return grpc.StatusCode.INTERNAL, "internal server error"
 
 
-def abort_with(context: grpc.ServicerContext, exc: Exception, what: str) -> NoReturn:
-    """End the call with `status_for`'s code; an INTERNAL one is logged with an incident id."""
+def _logged_status(exc: Exception, what: str) -> tuple[grpc.StatusCode, str]:
+    """`status_for`'s answer, logged; an INTERNAL one with an incident id in log and message."""
     code, message = status_for(exc)
     if code is grpc.StatusCode.INTERNAL:
         incident = uuid.uuid4().hex[:12]
@@ -146,4 +154,16 @@ def abort_with(context: grpc.ServicerContext, exc: Exception, what: str) -> NoRe
         message = f"{message} (incident {incident})"
     else:
         log.info("%s ended %s: %s", what, code.name, message)
-    context.abort(code, message)
+    return code, message
+
+
+def abort_with(context: grpc.ServicerContext, exc: Exception, what: str) -> NoReturn:
+    """End the call with `status_for`'s code; an INTERNAL one is logged with an incident id."""
+    context.abort(*_logged_status(exc, what))
+
+
+async def abort_with_async(
+    context: grpc.aio.ServicerContext[Any, Any], exc: Exception, what: str
+) -> NoReturn:
+    """`abort_with` for a handler running on the ``grpc.aio`` event loop."""
+    await context.abort(*_logged_status(exc, what))

@@ -82,11 +82,10 @@ from gearwatch.server.length_guard import LengthGuard
 from gearwatch.server.metrics import ServerMetrics
 from gearwatch.server.pipeline import AssetPipeline, Scored
 from gearwatch.server.plugin_host import PluginHost
-from gearwatch.server.served_assets import ServedAsset, ServedAssets
+from gearwatch.server.served_assets import ServedAsset, ServedAssets, WaitingAsset
 from gearwatch.server.state import (
     AssetState,
     LatestResult,
-    StateMismatchError,
     capture,
     identify_pipeline,
 )
@@ -159,16 +158,10 @@ class Ingest:
         self._host = host
         self._evidence = EvidenceStore()  # in memory only: gearwatch.server.evidence
         self._served = ServedAssets(config, store, metrics, host)
-        refused: list[StateMismatchError] = []
-        stored = [a for a in store.assets() if not ServedAssets.is_channel_key(a)]
-        for asset in sorted(set(config.assets) | set(stored)):
-            if config.pipeline_for(asset) is not None:
-                try:
-                    self._served.get(asset)
-                except StateMismatchError as exc:
-                    refused.append(exc)
-        if refused:
-            raise StateMismatchError(config.state.path, [p for e in refused for p in e.problems])
+        # every stored and configured asset served from its row's summary, its detectors
+        # restored on first use (gearwatch.server.served_assets); a baseline of other
+        # parameters refuses the start
+        self._served.open_stored(store.load_summaries(), configured=config.assets)
 
     def _runner_call(self, call: Callable[[], _T], *, deadline: float) -> _T:
         return self._runner.run(call, deadline=deadline)
@@ -202,16 +195,19 @@ class Ingest:
         """
         name, channel = split_channel_key(asset)
         served = self._served.peek(name)
-        if served is None:
-            return None
+        if served is None:  # not restored yet: what its row says (it has no other channel)
+            waiting = self._served.waiting_asset(name)
+            return None if waiting is None or channel else waiting.samples_per_rev
         unit = served.channels.get(channel) if channel else served
         return None if unit is None else unit.samples_per_rev
 
     def channels(self, asset: str) -> frozenset[str]:
         """The channels ``asset`` has on this server ("" once its default one has a frame)."""
         served = self._served.peek(asset)
-        if served is None:
-            return frozenset()
+        if served is None:  # not restored yet: its default channel, once it had a frame
+            waiting = self._served.waiting_asset(asset)
+            known = waiting is not None and waiting.samples_per_rev is not None
+            return frozenset({""}) if known else frozenset()
         with served.lock:
             return _channels_of(served)
 
@@ -443,7 +439,7 @@ class Ingest:
 
     def reject(self, rejection: Rejection) -> None:
         """Count a rejected frame (under its asset if served, else ``_unknown``)."""
-        asset = rejection.asset if self._served.peek(rejection.asset) else "_unknown"
+        asset = rejection.asset if self._served_or_waiting(rejection.asset) else "_unknown"
         self._metrics.board.reject(asset, rejection.reason.value)
         log.info(
             "rejected frame %s/%d: %s (%s)",
@@ -499,7 +495,7 @@ class Ingest:
         show anything learned before.
         False if the server has never seen ``asset`` (a typo must not create one).
         """
-        if self._served.peek(asset) is None and self._store.load(asset) is None:
+        if not self._served_or_waiting(asset) and self._store.load(asset) is None:
             return False
         served = self._served.get(asset)
         if served is None:
@@ -539,7 +535,7 @@ class Ingest:
         Welcome says nothing is committed); a stream open meanwhile keeps the
         position it was told. False if the server has never seen ``asset``.
         """
-        if self._served.peek(asset) is None and self._store.load(asset) is None:
+        if not self._served_or_waiting(asset) and self._store.load(asset) is None:
             return False
         served = self._served.get(asset)
         if served is None:
@@ -563,7 +559,7 @@ class Ingest:
         None if the server has never seen ``asset``, or if a detector is still
         learning (a half-learned state is no baseline to go back to).
         """
-        if self._served.peek(asset) is None and self._store.load(asset) is None:
+        if not self._served_or_waiting(asset) and self._store.load(asset) is None:
             return None
         served = self._served.get(asset)
         if served is None:
@@ -606,7 +602,9 @@ class Ingest:
             If the bytes are not a valid baseline, or it does not fit (why).
         """
         served = self._served.peek(asset)
-        if served is None and self._store.load(asset) is not None:  # stored, not loaded yet
+        if served is None and (  # stored or configured, not restored yet
+            self._served.is_waiting(asset) or self._store.load(asset) is not None
+        ):
             served = self._served.get(asset)
         pipeline_config = self._config.pipeline_for(asset)
         if served is None or pipeline_config is None:
@@ -667,9 +665,13 @@ class Ingest:
     def evidence(self, asset: str) -> list[bytes] | None:
         """The asset's kept evidence (`gearwatch.server.evidence`); None if it is not served."""
         served = self._served.peek(asset)
-        if served is None:
-            return None
+        if served is None:  # not restored yet: nothing kept since the start
+            return self._evidence.records_of([asset]) if self._served.is_waiting(asset) else None
         return self._evidence.records_of([unit.key for unit in served.every_channel()])
+
+    def _served_or_waiting(self, asset: str) -> bool:
+        """Whether ``asset`` is served: restored, or waiting for its first use."""
+        return self._served.peek(asset) is not None or self._served.is_waiting(asset)
 
     def status(self) -> list[AssetStatusData]:
         """A snapshot of every served asset, sorted by id."""
@@ -693,7 +695,8 @@ class Ingest:
                 # most any of its channels applied (its default one's without channels).
                 revolutions = max(unit.pipeline.revolutions for unit in a.every_channel())
                 rows.append(AssetStatusData(a.name, a.last_sequence, revolutions, detectors))
-        return rows
+        rows += [_waiting_status(w) for w in self._served.waiting()]
+        return sorted(rows, key=lambda row: row.asset)
 
 
 _WAIT_RETRIES = 2
@@ -704,6 +707,21 @@ def _channels_of(served: ServedAsset) -> frozenset[str]:
     """The channels of a served asset whose lock the caller holds ("" once the default has one)."""
     default = {""} if served.samples_per_rev is not None else set()
     return frozenset(default | set(served.channels))
+
+
+def _waiting_status(waiting: WaitingAsset) -> AssetStatusData:
+    """The status of an asset not restored yet, from its stored summary (as restored)."""
+    detectors = tuple(
+        DetectorStatusData(
+            name=name,
+            phase=phase.value,
+            learning_progress=progress,
+            threshold=_or_nan(_get(latest, "threshold")),
+            cdd=int(_get(latest, "cdd") or 0),
+        )
+        for name, phase, progress, latest in waiting.detectors()
+    )
+    return AssetStatusData(waiting.name, waiting.last_sequence, waiting.revolutions, detectors)
 
 
 def _get(latest: LatestResult | None, name: str) -> float | None:

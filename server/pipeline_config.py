@@ -94,18 +94,37 @@ class PipelineConfig:
 DEFAULT_PIPELINE = PipelineConfig(
     detectors=(
         DetectorSpec("optimal_filter", "optimal_filter"),
-        DetectorSpec("kurtosis", "kurtosis"),
-        DetectorSpec("cepstrum", "cepstrum"),
         DetectorSpec("gear_health", "gear_health"),
     )
 )
-"""The default pipeline: the optimal filter, both of the paper's baselines, ``gear_health``.
+"""The default pipeline: the optimal filter and ``gear_health``, the two detectors that page.
 
-The optimal filter is the default detector (the paper's method, and what the
-shipped alert was written for); ``gear_health`` runs beside it with its
-default parameters (``teeth: auto``: the tooth count read from the first
-learning window's TSA, or the indicators that need none when it shows no clear
-mesh), and the shipped ``GearToothFault`` alert pages on either.
+The optimal filter is the default detector: the paper's method, and what the
+shipped ``GearToothFault`` alert and the C_dd dashboards were written for.
+``gear_health`` runs beside it with its default parameters (``teeth: auto``:
+the tooth count read from the first learning window's TSA, or the indicators
+that need none when it shows no clear mesh): the fused TSA indicators a
+gear-diagnostics engineer expects, and a score that told the recorded
+SpectraQuest faults apart where the plain optimal filter did not
+(``docs/evaluation``). The alert pages on either, naming the detector.
+
+**Why not the paper's baselines.** Kurtosis and the synchronous cepstrum are
+what the paper compares the optimal filter *against*: the shipped rules never
+page on them, and on the simulated spall the cepstrum raised no sustained
+alarm on any seed (``docs/evaluation``). Every asset would pay for them all the
+same, out of the server's budget of 20,000 revolutions per core second (50 µs
+a revolution for everything, gRPC and the commit included, ≈ 25 µs of it for
+the detectors). At 1,200 samples and 16 revolutions a call
+(``benchmarks/bench_detectors.py``) the optimal filter costs ≈ 10 µs a
+revolution and ``gear_health`` ≈ 15 µs, against ≈ 20 µs for the cepstrum (the
+FFT of a 4-revolution window at every revolution) and ≈ 5 µs for kurtosis: the
+four together measured 68 µs a revolution, these two 31 µs in the same run on
+a loaded machine. The cepstrum also carries the window of its last 3
+revolutions, new at every batch: 19 kB written per batch, where issue #12
+budgets 2 kB. Both stay registered and run wherever they are asked for: in
+``gearwatch compare`` (`COMPARE_PIPELINE`), in a replay, or in a server
+pipeline that lists them (``detectors: [optimal_filter, gear_health,
+kurtosis, cepstrum]``).
 """
 
 COMPARE_PIPELINE = PipelineConfig(

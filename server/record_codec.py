@@ -31,6 +31,7 @@ from __future__ import annotations
 import base64
 import hashlib
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -38,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from gearwatch.server.record_chunks import (
+    CHUNK_MIN,
     CHUNKS_KEY,
     ChunkChecksumError,
     chunk_array,
@@ -173,13 +175,46 @@ def encode_record(state: AssetState) -> EncodedRecord:
     """
     parts: dict[str, tuple[str, str]] = {}
     try:
-        plain = _split(pack(state.to_plain()), "", parts)
+        plain = _encode(state.to_plain(), "", parts)
         text = json.dumps(plain, separators=(",", ":"), allow_nan=True)
     except (TypeError, ValueError) as exc:
         raise StateRecordError(
             f"asset {state.asset!r}: state is not JSON-serialisable: {exc}"
         ) from exc
     return EncodedRecord(text, parts)
+
+
+def _encode(value: Any, path: str, parts: dict[str, tuple[str, str]]) -> Any:
+    """``_split(pack(value), path, parts)`` in one walk of the tree instead of two.
+
+    Every commit encodes the whole state, a tree of a few hundred nodes, and
+    walking it twice in Python cost more than the JSON encoding. Where the
+    two steps meet on a node this walk does not decide alone (an array large
+    enough to be chunked, a mapping that holds the packed mark), it hands
+    the node to them.
+    """
+    if isinstance(value, dict):
+        data = value.get("data")
+        if _MARK in value or (isinstance(data, str) and len(data) >= CHUNK_MIN):
+            return _split(pack(value), path, parts)
+        return {
+            k: v if type(v) in _SCALARS else _encode(v, f"{path}/{k}", parts)
+            for k, v in value.items()
+        }
+    if isinstance(value, list):
+        shape = _float_rows(value)
+        if shape is not None and math.prod(shape) >= PACK_MIN:
+            return _split(_packed(value, shape), path, parts)
+        if any(isinstance(v, dict | list) for v in value):
+            return [
+                v if type(v) in _SCALARS else _encode(v, f"{path}/{i}", parts)
+                for i, v in enumerate(value)
+            ]
+    return _leaf(value, path, parts)
+
+
+_SCALARS = frozenset({int, float, bool, type(None)})
+"""Leaves both steps leave as they are; most of a state's nodes, told apart without a call."""
 
 
 def _split(value: Any, path: str, parts: dict[str, tuple[str, str]]) -> Any:
@@ -191,6 +226,11 @@ def _split(value: Any, path: str, parts: dict[str, tuple[str, str]]) -> Any:
         return {k: _split(v, f"{path}/{k}", parts) for k, v in value.items()}
     if isinstance(value, list) and any(isinstance(v, dict | list) for v in value):
         return [_split(v, f"{path}/{i}", parts) for i, v in enumerate(value)]
+    return _leaf(value, path, parts)
+
+
+def _leaf(value: Any, path: str, parts: dict[str, tuple[str, str]]) -> Any:
+    """``value`` itself, or moved to ``parts`` under ``path`` if its JSON is `PART_MIN` or more."""
     if not _may_be_large(value):
         return value
     body = json.dumps(value, separators=(",", ":"), allow_nan=True)

@@ -21,6 +21,13 @@ own ``restore_state`` refuses a state format it cannot read.
 
 `AssetState.to_json` and `AssetState.from_json` validate strictly; a record
 that does not parse as this version raises `StateRecordError` naming the asset.
+
+What a start reads of a record without restoring its detectors is
+`gearwatch.server.state_summary` (`StateSummary`, `RecordSummary`). It also
+holds the checks of a row's own fields (`RecordReader`, with
+`StateRecordError`, `LatestResult` and `STATE_VERSION`, all importable from
+here as before): a whole record is read with the same checks plus its slots'
+parameters and detector state, so a summary and a record reject the same rows.
 """
 
 from __future__ import annotations
@@ -29,7 +36,6 @@ import functools
 import hashlib
 import inspect
 import json
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -41,16 +47,28 @@ from gearwatch.plugins.detector import Phase
 from gearwatch.plugins.registry import Registration
 from gearwatch.server.pipeline import PIPELINE_STATE_VERSION, AssetPipeline
 from gearwatch.server.pipeline_config import DetectorSpec
+from gearwatch.server.state_summary import (
+    STATE_VERSION,
+    LatestResult,
+    RecordReader,
+    RecordSummary,
+    SlotSummary,
+    StateRecordError,
+    StateSummary,
+)
 
 __all__ = [
     "STATE_VERSION",
     "AssetState",
     "LatestResult",
     "ParameterMismatch",
+    "RecordSummary",
     "SlotIdentity",
     "SlotState",
+    "SlotSummary",
     "StateMismatchError",
     "StateRecordError",
+    "StateSummary",
     "canonical_json",
     "capture",
     "identify",
@@ -58,14 +76,7 @@ __all__ = [
     "mismatches",
 ]
 
-STATE_VERSION = 2
-"""Version of the `AssetState` layout (1 was the untyped, unfingerprinted dict)."""
-
 _JSON_SCALARS = (type(None), bool, int, float, str)
-
-
-class StateRecordError(ValueError):
-    """A stored record is not a valid `AssetState` of this version; the message names the asset."""
 
 
 def canonical_json(value: Any) -> str:
@@ -194,16 +205,6 @@ def identify_pipeline(
 
 
 @dataclass(frozen=True)
-class LatestResult:
-    """A monitoring detector's last row: C_dd, score, S_d, σ_r² (None where it has none)."""
-
-    cdd: int
-    score: float | None
-    threshold: float | None
-    residual_variance: float | None = None
-
-
-@dataclass(frozen=True)
 class SlotState:
     """One detector slot of an asset, as stored."""
 
@@ -294,58 +295,25 @@ class AssetState:
     @classmethod
     def from_plain(cls, asset: str, data: Any) -> AssetState:
         """Validate ``data`` (what `to_plain` returned) as the record of ``asset``."""
-        r = _Reader(asset)
-        r.keys(data, "", _ASSET_KEYS)
-        version = data["version"]
-        if version != STATE_VERSION:
-            raise StateRecordError(
-                f"asset {asset!r}: stored state version {version!r}, this gearwatch reads "
-                f"{STATE_VERSION}"
-            )
-        if data["asset"] != asset:
-            raise StateRecordError(
-                f"asset {asset!r}: the stored state is of asset {data['asset']!r}"
-            )
-        slots = data["slots"]
-        if not isinstance(slots, list):
-            raise StateRecordError(f"asset {asset!r}: slots: expected a list")
+        r = RecordReader(asset)
+        head = r.head(data)
+        slots = tuple(_slot(r, item, f"slots[{i}]") for i, item in enumerate(data["slots"]))
         return cls(
             asset=asset,
-            learn_revolutions=r.count(data["learn_revolutions"], "learn_revolutions", least=1),
-            revolutions=r.count(data["revolutions"], "revolutions"),
-            samples_per_rev=r.optional_count(data["samples_per_rev"], "samples_per_rev"),
-            last_timestamp=r.optional_float(data["last_timestamp"], "last_timestamp"),
-            slots=tuple(r.slot(item, f"slots[{i}]") for i, item in enumerate(slots)),
+            slots=slots,
             sensor_faults=r.optional_mapping(data["sensor_faults"], "sensor_faults"),
+            **head,
         )
 
 
-_ASSET_KEYS = frozenset(
-    {
-        "version",
-        "asset",
-        "learn_revolutions",
-        "revolutions",
-        "samples_per_rev",
-        "last_timestamp",
-        "slots",
-        "sensor_faults",
-    }
-)
-_SLOT_KEYS = frozenset(
-    {
-        "name",
-        "plugin",
-        "plugin_version",
-        "params",
-        "fingerprint",
-        "phase",
-        "learned",
-        "state",
-        "latest",
-    }
-)
-_LATEST_KEYS = frozenset({"cdd", "score", "threshold", "residual_variance"})
+def _slot(r: RecordReader, data: Any, where: str) -> SlotState:
+    """A whole stored slot: the fields its summary holds, and its parameters and detector state."""
+    head = r.slot_head(data, where)
+    params = r.optional_mapping(data["params"], f"{where}.params")
+    state = r.optional_mapping(data["state"], f"{where}.state")
+    if params is None or state is None:
+        raise r.fail(where, "params and state mappings", None)
+    return SlotState(params=params, detector_state=state, **head)
 
 
 def _slot_plain(s: SlotState) -> dict[str, Any]:
@@ -368,105 +336,6 @@ def _slot_plain(s: SlotState) -> dict[str, Any]:
             "residual_variance": latest.residual_variance,
         },
     }
-
-
-class _Reader:
-    """Strict field checks for one asset's record; every error names the asset and the field."""
-
-    def __init__(self, asset: str) -> None:
-        self.asset = asset
-
-    def fail(self, where: str, expected: str, value: Any) -> StateRecordError:
-        return StateRecordError(
-            f"asset {self.asset!r}: stored state: {where}: expected {expected}, got {value!r}"
-        )
-
-    def keys(self, data: Any, where: str, keys: frozenset[str]) -> None:
-        if not isinstance(data, dict):
-            raise self.fail(where or "record", "a mapping", type(data).__name__)
-        if set(data) != keys:
-            missing, unknown = sorted(keys - set(data)), sorted(set(data) - keys, key=str)
-            raise StateRecordError(
-                f"asset {self.asset!r}: stored state{' ' + where if where else ''}: "
-                f"missing keys {missing}, unknown keys {unknown}"
-            )
-
-    def count(self, value: Any, where: str, least: int = 0) -> int:
-        if isinstance(value, bool) or not isinstance(value, int) or value < least:
-            raise self.fail(where, f"an integer ≥ {least}", value)
-        return value
-
-    def optional_count(self, value: Any, where: str) -> int | None:
-        return None if value is None else self.count(value, where, least=1)
-
-    def optional_float(self, value: Any, where: str) -> float | None:
-        if value is None:
-            return None
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(where, "a number or null", value)
-        return float(value)
-
-    def finite(self, value: Any, where: str) -> float | None:
-        number = self.optional_float(value, where)
-        if number is not None and not math.isfinite(number):
-            raise self.fail(where, "a finite number or null", value)
-        return number
-
-    def text(self, value: Any, where: str) -> str:
-        if not isinstance(value, str) or not value:
-            raise self.fail(where, "a non-empty string", value)
-        return value
-
-    def optional_mapping(self, value: Any, where: str) -> dict[str, Any] | None:
-        if value is not None and not isinstance(value, dict):
-            raise self.fail(where, "a mapping or null", value)
-        return value
-
-    def slot(self, data: Any, where: str) -> SlotState:
-        self.keys(data, where, _SLOT_KEYS)
-        name = self.text(data["name"], f"{where}.name")
-        fingerprint = self.text(data["fingerprint"], f"{where}.fingerprint")
-        if len(fingerprint) != 64 or any(c not in "0123456789abcdef" for c in fingerprint):
-            raise self.fail(f"{where}.fingerprint", "a sha256 in hex", fingerprint)
-        try:
-            phase = Phase(data["phase"])
-        except ValueError:
-            raise self.fail(f"{where}.phase", "'learning' or 'monitoring'", data["phase"]) from None
-        params = self.optional_mapping(data["params"], f"{where}.params")
-        state = self.optional_mapping(data["state"], f"{where}.state")
-        if params is None or state is None:
-            raise self.fail(where, "params and state mappings", None)
-        version = data["plugin_version"]
-        if version is not None and not isinstance(version, str):
-            raise self.fail(f"{where}.plugin_version", "a string or null", version)
-        latest = None
-        if data["latest"] is not None:
-            if phase is not Phase.MONITORING:
-                raise self.fail(f"{where}.latest", "null while learning", data["latest"])
-            self.keys(data["latest"], f"{where}.latest", _LATEST_KEYS)
-            item = data["latest"]
-            cdd = item["cdd"]
-            if cdd not in (0, 1) or isinstance(cdd, bool):
-                raise self.fail(f"{where}.latest.cdd", "0 or 1", cdd)
-            latest = LatestResult(
-                cdd=int(cdd),
-                score=self.finite(item["score"], f"{where}.latest.score"),
-                threshold=self.finite(item["threshold"], f"{where}.latest.threshold"),
-                residual_variance=self.finite(
-                    item["residual_variance"], f"{where}.latest.residual_variance"
-                ),
-            )
-        return SlotState(
-            name=name,
-            plugin=self.text(data["plugin"], f"{where}.plugin"),
-            plugin_version=version,
-            params=params,
-            fingerprint=fingerprint,
-            phase=phase,
-            learned=self.count(data["learned"], f"{where}.learned"),
-            detector_state=state,
-            latest=latest,
-        )
 
 
 # -- from a pipeline, and against a configuration ------------------------------------

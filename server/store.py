@@ -53,7 +53,7 @@ from typing import Any, Self
 
 from gearwatch.server.group_commit import GroupCommitter
 from gearwatch.server.record_codec import PartChecksumError, decode_record, part_digests
-from gearwatch.server.state import AssetState, StateRecordError
+from gearwatch.server.state import AssetState, RecordSummary, StateRecordError
 from gearwatch.server.store_api import AssetRecord, StateStore, WriteStats
 from gearwatch.server.store_file import (
     APPLICATION_ID,
@@ -69,7 +69,7 @@ from gearwatch.server.store_file import (
     rollback,
     write_error,
 )
-from gearwatch.server.store_rows import StoreRow, make_row, record_checksum
+from gearwatch.server.store_rows import StoreRow, make_row, record_checksum, summarise_row
 
 __all__ = [
     "APPLICATION_ID",
@@ -276,6 +276,27 @@ class SqliteStateStore:
         if problems:
             raise StoreError("; ".join(problems))
         return records
+
+    def load_summaries(self) -> dict[str, RecordSummary]:
+        """Every row's summary by key, its checksum verified, its parts not read.
+
+        What a start needs of each stored asset
+        (`gearwatch.server.served_assets.ServedAssets.open_stored`): a few
+        kilobytes of a row rather than its whole record. `StoreError` names
+        every damaged row.
+        """
+        rows = self._query(f"SELECT {_SELECT} FROM asset_state ORDER BY asset")
+        summaries, problems = {}, []
+        for row in rows:
+            try:
+                summaries[row[0]] = summarise_row(
+                    str(self.path), row, lambda asset: self._checksum_error(asset, "stored record")
+                )
+            except StoreError as exc:
+                problems.append(str(exc))
+        if problems:
+            raise StoreError("; ".join(problems))
+        return summaries
 
     def _remember(self, asset: str, digests: dict[str, str]) -> None:
         """Note the parts on disk (sha256 by path), so an unchanged one is not rewritten.

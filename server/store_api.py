@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from gearwatch.server.state import AssetState
+from gearwatch.server.state import AssetState, RecordSummary
 
 __all__ = ["AssetRecord", "StateStore", "WriteStats"]
 
@@ -68,6 +68,10 @@ class StateStore(Protocol):
 
     def load(self, asset: str) -> AssetRecord | None:
         """The record of ``asset``, or None if it has none."""
+        ...
+
+    def load_summaries(self) -> dict[str, RecordSummary]:
+        """Every row's summary by key (checksum verified, parts not read): what a start needs."""
         ...
 
     def load_all(self) -> dict[str, AssetRecord]:

@@ -44,11 +44,11 @@ import psycopg
 from gearwatch.server import store_postgres_rows as row_changes
 from gearwatch.server.frames import split_channel_key
 from gearwatch.server.group_commit import GroupCommitter
-from gearwatch.server.state import AssetState
+from gearwatch.server.state import AssetState, RecordSummary
 from gearwatch.server.store_api import AssetRecord, WriteStats
 from gearwatch.server.store_file import StoreError
 from gearwatch.server.store_postgres_fence import Epoch, OwnershipLostError
-from gearwatch.server.store_postgres_rows import SELECT, read_parts, read_record
+from gearwatch.server.store_postgres_rows import SELECT, checksum_error, read_parts, read_record
 from gearwatch.server.store_postgres_schema import (
     IDLE_IN_TRANSACTION_S,
     SCHEMA_VERSION,
@@ -56,7 +56,7 @@ from gearwatch.server.store_postgres_schema import (
     describe,
     write_error,
 )
-from gearwatch.server.store_rows import StoreRow, make_row
+from gearwatch.server.store_rows import StoreRow, make_row, summarise_row
 
 __all__ = [
     "ACQUIRE_WAIT_S",
@@ -288,6 +288,29 @@ class PostgresStateStore:
         if problems:
             raise StoreError("; ".join(problems))
         return records
+
+    def load_summaries(self) -> dict[str, RecordSummary]:
+        """Every row's summary by key, its checksum verified, its parts not read."""
+
+        def read(conn: _Conn) -> list[tuple[Any, ...]]:
+            rows: list[tuple[Any, ...]] = conn.execute(
+                f"SELECT {SELECT} FROM gearwatch_asset_state ORDER BY asset"
+            ).fetchall()
+            return rows
+
+        summaries, problems = {}, []
+        for row in self._run(read, read_only=True):
+            try:
+                summaries[row[0]] = summarise_row(
+                    self.where,
+                    (*row[:4], int(row[4]), row[5]),
+                    lambda asset: checksum_error(self.where, asset, "stored record"),
+                )
+            except StoreError as exc:
+                problems.append(str(exc))
+        if problems:
+            raise StoreError("; ".join(problems))
+        return summaries
 
     def assets(self) -> list[str]:
         """Keys with a record, sorted (channel keys included, as in the SQLite store)."""

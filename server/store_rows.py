@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import hashlib
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from gearwatch.server.record_codec import EncodedRecord, encode_record
-from gearwatch.server.state import AssetState, StateRecordError
+from gearwatch.server.state import AssetState, RecordSummary, StateRecordError, StateSummary
 from gearwatch.server.store_file import StoreError
 
-__all__ = ["StoreRow", "make_row", "record_checksum"]
+__all__ = ["StoreRow", "make_row", "record_checksum", "summarise_row"]
 
 
 def record_checksum(
@@ -26,6 +26,32 @@ def record_checksum(
     head = f"{asset}\x00{last_sequence}\x00{revolutions}\x00".encode()
     body = b"\x00" if text is None else b"\x01" + text.encode()
     return hashlib.sha256(head + body).hexdigest()
+
+
+def summarise_row(
+    where: str, row: tuple[object, ...], checksum_error: Callable[[str], StoreError]
+) -> RecordSummary:
+    """The summary of one ``asset_state`` row (`COLUMNS` order), its checksum verified.
+
+    Its parts are not read: they are verified when the record is loaded whole.
+    ``where`` names the store in errors; ``checksum_error(asset)`` is the
+    store's error for a row that fails its checksum.
+    """
+    asset, last_sequence, text, checksum, revolutions, _ = row
+    if (
+        not isinstance(asset, str)
+        or not isinstance(text, str | None)
+        or not isinstance(revolutions, int)
+        or not isinstance(last_sequence, int | None)
+    ):
+        raise StoreError(f"{where}: asset {asset!r}: stored record is damaged (types)")
+    if record_checksum(asset, last_sequence, revolutions, text) != checksum:
+        raise checksum_error(asset)
+    try:
+        state = None if text is None else StateSummary.from_row_text(asset, text)
+    except StateRecordError as exc:
+        raise StoreError(f"{where}: {exc}") from exc
+    return RecordSummary(asset, last_sequence, revolutions, state)
 
 
 @dataclass(frozen=True)

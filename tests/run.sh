@@ -10,16 +10,17 @@ log "install gearwatch with its development extras"
 python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
 
 # Real Prometheus, Alertmanager and promtool for the rule and integration tests, and
-# PostgreSQL for the shared state store's tests (a throwaway cluster per run).
+# PostgreSQL for the shared state store's tests (a throwaway cluster per run), and
+# HAProxy for the agent-behind-a-balancer tests.
 if ! command -v promtool >/dev/null || ! command -v prometheus-alertmanager >/dev/null \
-  || ! compgen -G '/usr/lib/postgresql/*/bin/initdb' >/dev/null; then
+  || ! compgen -G '/usr/lib/postgresql/*/bin/initdb' >/dev/null || ! command -v haproxy >/dev/null; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-    log "install Debian's prometheus, prometheus-alertmanager and postgresql"
+    log "install Debian's prometheus, prometheus-alertmanager, postgresql and haproxy"
     apt-get update -qq
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
-      prometheus prometheus-alertmanager postgresql >/dev/null
+      prometheus prometheus-alertmanager postgresql haproxy >/dev/null
   else
-    echo "promtool/prometheus-alertmanager/postgresql missing and not root: their tests will skip" >&2
+    echo "promtool/prometheus-alertmanager/postgresql/haproxy missing and not root: their tests will skip" >&2
   fi
 fi
 

@@ -20,14 +20,14 @@ route:
       repeat_interval: 4h
 
 inhibit_rules:
-  # A server down silences what it can no longer tell apart; a silent agent
-  # explains an asset whose learning does not progress.
-  - source_matchers: ['alertname="GearwatchServerDown"']
-    target_matchers: ['alertname=~"GearwatchAgentSilent|GearwatchAssetStuckLearning"']
-    equal: [instance]
+  # A silent agent explains an asset whose learning does not progress. The
+  # asset alerts carry no `instance` (they follow an asset from server replica
+  # to replica), so `equal` names the asset and its job only. A server down
+  # does not inhibit them: behind HAProxy its assets move to another replica,
+  # and one still silent then is an asset nobody monitors.
   - source_matchers: ['alertname="GearwatchAgentSilent"']
     target_matchers: ['alertname="GearwatchAssetStuckLearning"']
-    equal: [instance, asset]
+    equal: [job, asset]
 
 receivers:
   - name: on-call

@@ -384,8 +384,11 @@ class GearHealthDetector(ThresholdedDetector):
 
     def score_block(self, block: Block) -> Scores:
         """d²/k per revolution, each indicator's value as an extra."""
-        values, _ = self._ready().update(block)
-        vectors = self._vectors(values)
+        stream = self._ready()
+        if stream.names == tuple(self.indicators):  # no NA4*: the stream's values are the vectors
+            vectors, _ = stream.update_rows(block)
+        else:
+            vectors = self._vectors(stream.update(block)[0])
         extras = {n: vectors[:, i] for i, n in enumerate(self.indicators)}
         return self._distance(vectors), extras
 

@@ -66,19 +66,13 @@ from gearwatch.plugins.detector import StateError
 from gearwatch.plugins.gear import (
     SynchronousAverager,
     central_moments,
-    crest_factor,
-    energy_ratio,
     envelope_about_mesh,
-    fm0,
     gear_signals,
-    normalised_moments,
-    rms,
-    sideband_level_factor,
 )
+from gearwatch.plugins.gear.indicator_set import SET_INDICATORS, indicator_set
 from gearwatch.plugins.gear.tsa import (
     BlockAverager,
     computation_points,
-    pack_array,
     unpack_array,
 )
 
@@ -238,12 +232,19 @@ class IndicatorStream:
         first call with a step ≥ ``window`` hands the stream over to the block
         averager; a step below ``window`` after that raises `ValueError`.
         """
+        values, computed = self.update_rows(block, hop=hop)
+        return {n: values[:, i] for i, n in enumerate(self.names)}, computed
+
+    def update_rows(
+        self, block: NDArray[np.float64], *, hop: int | None = None
+    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """As `update`, the values as one array: a row per revolution, a column per name."""
         step = self.hop if hop is None else hop
         if self._block is None and step < self.window:
             tsa, computed = self._slide(block, step)
         else:
             tsa, computed = self._average_blocks(block, step)
-        return self._values(tsa, computed)
+        return self._values(tsa, computed), computed
 
     def _slide(
         self, block: NDArray[np.float64], step: int
@@ -287,61 +288,33 @@ class IndicatorStream:
             return BlockAverager(window=self.window, step=step, samples_per_rev=samples_per_rev)
         return BlockAverager.following(self._averager, step=step)
 
-    def _values(
-        self, tsa: NDArray[np.float64], computed: NDArray[np.bool_]
-    ) -> tuple[dict[str, NDArray[np.float64]], NDArray[np.bool_]]:
+    def _values(self, tsa: NDArray[np.float64], computed: NDArray[np.bool_]) -> NDArray[np.float64]:
         """Each indicator per revolution: computed on ``tsa`` where ``computed``, else carried."""
-        rows = computed.shape[0]
-        out = np.empty((rows, len(self.names)))
-        before = self._last
-        where = np.flatnonzero(computed)
-        if where.size:
-            out[where] = self.compute(tsa)
-            self._last = out[where[-1]].copy()
-        # every other row repeats the last value computed before it (in this block or earlier)
-        last_index = np.maximum.accumulate(np.where(computed, np.arange(rows), -1))
-        carried = last_index < 0
-        out[carried] = before
-        rest = ~carried & ~computed
-        out[rest] = out[last_index[rest]]
-        return {n: out[:, i] for i, n in enumerate(self.names)}, computed
+        # row 0 the values carried in, then one row per point of this block
+        values = np.empty((tsa.shape[0] + 1, len(self.names)))
+        values[0] = self._last
+        if tsa.shape[0]:
+            values[1:] = self.compute(tsa)
+            self._last = values[-1].copy()
+        # each revolution repeats the last point at or before it: the n-th of the block, or
+        # none (0, the values carried in)
+        out: NDArray[np.float64] = values[np.cumsum(computed)]
+        return out
 
     def compute(self, tsa: NDArray[np.float64]) -> NDArray[np.float64]:
         """The indicators of TSA rows, shape (rows, len(names)), in ``names`` order.
 
-        One `~gearwatch.plugins.gear.gear_signals` transform, then each wanted
-        indicator by its function in `gearwatch.plugins.gear`, so a definition
-        lives in one place.
+        One `~gearwatch.plugins.gear.gear_signals` transform, then the wanted
+        indicators together (`~gearwatch.plugins.gear.indicator_set`: the
+        expressions of their functions in `gearwatch.plugins.gear`, equal bit
+        for bit, in a few calls over stacked signals), so a definition lives
+        in one place.
         """
         names = self._wanted
         s = gear_signals(
             tsa, teeth=self.teeth, shaft_harmonics=self.shaft_harmonics, sidebands=self.sidebands
         )
-        got: dict[str, NDArray[np.float64]] = {}
-        # the moments of each signal once; FM4, M6A, M8A, kurtosis are their ratios
-        if names & {"fm4", "m6a", "m8a"}:
-            top = 8 if "m8a" in names else 6 if "m6a" in names else 4
-            ratios = normalised_moments(central_moments(s.difference, top=top))
-            got.update(zip(("fm4", "m6a", "m8a"), ratios, strict=False))
-        if "tsa_rms" in names:
-            got["tsa_rms"] = rms(s.tsa)
-        if "tsa_crest" in names:
-            got["tsa_crest"] = crest_factor(s.tsa)
-        if "tsa_kurtosis" in names:
-            (got["tsa_kurtosis"],) = normalised_moments(central_moments(s.tsa))
-        if names & {"residual_kurtosis", "residual_m2", "residual_m4"}:
-            moments = central_moments(s.residual)
-            got["residual_m2"], got["residual_m4"] = moments
-            (got["residual_kurtosis"],) = normalised_moments(moments)
-        if "energy_ratio" in names:
-            got["energy_ratio"] = energy_ratio(s.difference, s.regular)
-        if "fm0" in names:
-            got["fm0"] = fm0(s.tsa, mesh_orders=s.masks.mesh_orders, spectrum=s.spectrum)
-        if "sideband_level" in names:
-            assert self.teeth is not None
-            got["sideband_level"] = sideband_level_factor(
-                s.tsa, teeth=self.teeth, spectrum=s.spectrum
-            )
+        got = indicator_set(s, names & SET_INDICATORS, teeth=self.teeth)
         if names & {"envelope_m2", "envelope_m4"}:
             assert self.teeth is not None
             env = envelope_about_mesh(s.tsa, teeth=self.teeth, sidebands=self.sidebands)
@@ -360,9 +333,11 @@ class IndicatorStream:
         (``indicators``) were computed on, and the only one the stream keeps
         (until that point, the sliding TSA it was handed over with).
         ``None`` before the first revolution (in blocks from the start: before
-        the first point). One `gear_signals` transform of the TSA (≈ 0.2 ms at
-        1,200 samples), so call it for a flagged revolution, not for every
-        one. Keys (numpy arrays are one value per sample or order):
+        the first point), and after a restore in blocks until the next point
+        (the evidence TSA is not saved: `state_dict`). One `gear_signals`
+        transform of the TSA (≈ 0.2 ms at 1,200 samples), so call it for a
+        flagged revolution, not for every one. Keys (numpy arrays are one value
+        per sample or order):
 
         ``kind``
             ``"tsa"``: the layout `gearwatch inspect` plots.
@@ -418,22 +393,25 @@ class IndicatorStream:
         }
 
     def state_dict(self) -> dict[str, Any]:
-        """The averager, the evidence TSA in blocks, the last values (NaN as null), JSON-compatible.
+        """The averager and the last values (NaN as null), JSON-compatible.
 
         Sliding: ``averager`` (its ring), ``block`` null. In blocks:
-        ``averager`` null and ``block`` the block averager (``averager``: a
-        partial sum at most), the evidence TSA (``tsa``, packed) and how many
-        revolutions it averages: some 13 kB at 1,200 samples, where the ring
-        is 100 kB. A state from before blocks has no ``block`` key and
-        restores sliding.
+        ``averager`` null and ``block`` the block averager's state (a partial
+        sum at most: none at a computation point, 12.8 kB packed mid-window at
+        1,200 samples, where the ring is 100 kB).
+
+        The evidence TSA is not saved. In blocks it is new at every point, so
+        with it every batch would write 12.8 kB more, for a value only an
+        alarm in the few revolutions between a restart and the next point
+        could use, and which the server's evidence ring (in memory, empty
+        after a restart) would not keep across the restart anyway. A restored
+        stream in blocks has no evidence until its next point (`evidence`
+        returns None: the server records the score alone). States saved with
+        it (``block.tsa``) still restore it.
         """
         block = None
         if self._block is not None:
-            block = {
-                "averager": self._block.state_dict(),
-                "tsa": None if self._tsa is None else pack_array(self._tsa),
-                "tsa_revolutions": self._tsa_revolutions,
-            }
+            block = {"averager": self._block.state_dict()}
         return {
             "averager": None if self._averager is None else self._averager.state_dict(),
             "block": block,
@@ -472,14 +450,18 @@ class IndicatorStream:
         return restored, None, _current_tsa(averager), restored.count
 
     def _block_state(self, block: Mapping[str, Any]) -> _Averaging:
-        """The block averager of a state, the evidence TSA and how many revolutions it averages."""
+        """The block averager of a state, and the evidence TSA if the state holds one.
+
+        States saved before the evidence TSA was left out hold it as
+        ``tsa`` with ``tsa_revolutions``; it is checked and restored.
+        """
         restored = BlockAverager.from_state(block["averager"])
         if restored.window != self.window:
             raise StateError(f"block averager window {restored.window}, configured {self.window}")
-        if block["tsa"] is None:
+        if block.get("tsa") is None:
             return None, restored, None, 0
         tsa = unpack_array(block["tsa"])
-        revolutions = block["tsa_revolutions"]
+        revolutions = block.get("tsa_revolutions")
         if tsa.shape != (restored.samples_per_rev,) or not np.isfinite(tsa).all():
             raise StateError(f"evidence TSA of shape {tsa.shape} or not finite")
         if type(revolutions) is not int or not 1 <= revolutions <= self.window:

@@ -44,7 +44,34 @@ from gearwatch.plugins.optimal_filter.kalman import (
 )
 from gearwatch.plugins.state_codec import decode_array, decode_vector, encode_array
 
-__all__ = ["OptimalFilterDetector"]
+__all__ = ["OptimalFilterDetector", "row_variance"]
+
+
+def row_variance(rows: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``rows.var(axis=1)``, bit for bit, computed in ``rows`` (which it overwrites).
+
+    The operations of numpy's own ``var`` (the row sums divided by the
+    count, the deviations squared, their sums divided by the count), in
+    place: one 150 kB temporary fewer for a 16 × 1,200 block, and none of
+    ``var``'s argument handling, ≈ 0.4 µs a revolution of the optimal
+    filter's ≈ 9. ``rows`` must be a C-contiguous float64 array the caller
+    owns and no longer needs (here the residual and centred blocks).
+
+    Examples
+    --------
+    >>> x = np.array([[1.0, 2.0, 4.0], [0.5, 0.5, 0.5]])
+    >>> expected = x.var(axis=1)
+    >>> bool(np.array_equal(row_variance(x), expected))
+    True
+    """
+    count = rows.shape[1]
+    mean = np.add.reduce(rows, axis=1, keepdims=True)
+    np.true_divide(mean, count, out=mean)
+    np.subtract(rows, mean, out=rows)
+    np.square(rows, out=rows)
+    variance: NDArray[np.float64] = np.add.reduce(rows, axis=1)
+    np.true_divide(variance, count, out=variance)
+    return variance
 
 
 class OptimalFilterDetector(ThresholdedDetector):
@@ -122,10 +149,10 @@ class OptimalFilterDetector(ThresholdedDetector):
         assert self.model_ is not None and self._filter is not None
         centred = block - self.model_.mean
         residual = self._filter(centred.ravel()).reshape(block.shape)
-        residual_variance = residual.var(axis=1)
+        residual_variance = row_variance(residual)
         if not self.relative:
             return residual_variance, {"residual_variance": residual_variance}
-        signal_variance = centred.var(axis=1)
+        signal_variance = row_variance(centred)
         with np.errstate(divide="ignore", invalid="ignore"):
             score = np.where(signal_variance > 0, residual_variance / signal_variance, 0.0)
         return score, {"residual_variance": residual_variance}

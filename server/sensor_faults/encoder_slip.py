@@ -89,8 +89,12 @@ depend on the rows it came with (``cumsum`` and elementwise sums, no BLAS;
 the reference updates at fixed counts of tracked revolutions), so a server
 fed in batches and a replay fed file by file hold the same state.
 
-State: version 2 adds the reference and the lag history; a version-1 state
-is restored with the meaning `EncoderSlipTracker.restore_state` documents.
+State: version 2 adds the reference and the lag history; version 3 leaves
+out the matched filter once the reference is seeded (it is the reference's
+`SlipReference.matched`, recomputed on restore, bit for bit), so a commit
+does not rewrite 4.8 kB of filter, 601 complex lines of which 3 are not
+zero, at every epoch. Version-1 and version-2 states are restored with the
+meaning `EncoderSlipTracker.restore_state` documents.
 """
 
 from __future__ import annotations
@@ -107,15 +111,16 @@ from gearwatch.plugins.state_codec import decode_array, encode_array
 from gearwatch.server.sensor_faults.slip_reference import EPOCH, SlipReference
 from gearwatch.server.sensor_faults.slip_sums import LearningSums, running_sum
 
-__all__ = ["MIN_SAMPLES_PER_REV", "EncoderSlipTracker", "lags"]
+__all__ = ["MIN_SAMPLES_PER_REV", "EncoderSlipTracker", "LagSearch", "lags"]
 
 log = logging.getLogger(__name__)
 
 MIN_SAMPLES_PER_REV = 16
 """Below this a one-sample lag is a large fraction of a tooth pitch: the check stays off."""
 
-_STATE_VERSION = 2
-"""2 added the adaptive reference and the lag history; 1 is restored as `restore_state` says."""
+_STATE_VERSION = 3
+"""3 derives the filter from a seeded reference; 2 added the reference and the lag history."""
+_VERSIONS = (1, 2, _STATE_VERSION)
 _PERSIST = 3
 """Revolutions whose median lag decides a slip: a step is one that two of three keep."""
 Complex = NDArray[np.complex128]
@@ -162,21 +167,43 @@ def lags(
     >>> float(np.round(lags(np.fft.rfft(x), g, samples_per_rev=64, centre=0, window=3)[0], 6))
     2.0
     """
-    grid = centre + np.arange(-window - 1, window + 2)
-    bins = np.flatnonzero(matched)
-    omega = 2.0 * np.pi * bins / samples_per_rev
-    product = np.conj(spectra[:, bins]) * matched[bins]
-    steer = np.exp(1j * np.outer(omega, grid))
-    # an elementwise sum, not a matrix product: BLAS sums in an order that depends on
-    # the block's row count, and a row's lag must not depend on what came with it
-    corr = np.real(product[:, :, None] * steer[None, :, :]).sum(axis=1)
-    peak = 1 + np.argmax(corr[:, 1:-1], axis=1)
-    rows = np.arange(corr.shape[0])
-    left, mid, right = corr[rows, peak - 1], corr[rows, peak], corr[rows, peak + 1]
-    curvature = left - 2.0 * mid + right
-    with np.errstate(divide="ignore", invalid="ignore"):
-        delta = np.where(curvature < 0, 0.5 * (left - right) / curvature, 0.0)
-    return np.asarray(grid[peak] + np.clip(delta, -0.5, 0.5), dtype=np.float64)
+    return LagSearch(matched, samples_per_rev=samples_per_rev, centre=centre, window=window)(
+        spectra
+    )
+
+
+class LagSearch:
+    """`lags` against one filter and centre, its steering terms computed once.
+
+    The tracker searches every block of a stream against the same filter
+    (it changes once per `EPOCH`) and, but after a slip, the same centre:
+    the lines, their weights and the complex exponentials of the grid are the
+    same each time, and cost as much as the search itself. The arithmetic is
+    `lags`' own, in the same order, so the lags are the same bits.
+    """
+
+    def __init__(self, matched: Complex, *, samples_per_rev: int, centre: int, window: int) -> None:
+        self.matched = matched
+        self.centre = centre
+        self.grid = centre + np.arange(-window - 1, window + 2)
+        self.bins = np.flatnonzero(matched)
+        omega = 2.0 * np.pi * self.bins / samples_per_rev
+        self.weights = matched[self.bins]
+        self.steer = np.exp(1j * np.outer(omega, self.grid))[None, :, :]
+
+    def __call__(self, spectra: Complex) -> NDArray[np.float64]:
+        """The lag of each row of ``spectra`` (full one-sided spectra, DC bin zeroed)."""
+        product = np.conj(spectra[:, self.bins]) * self.weights
+        # an elementwise sum, not a matrix product: BLAS sums in an order that depends on
+        # the block's row count, and a row's lag must not depend on what came with it
+        corr = np.real(product[:, :, None] * self.steer).sum(axis=1)
+        peak = 1 + np.argmax(corr[:, 1:-1], axis=1)
+        rows = np.arange(corr.shape[0])
+        left, mid, right = corr[rows, peak - 1], corr[rows, peak], corr[rows, peak + 1]
+        curvature = left - 2.0 * mid + right
+        with np.errstate(divide="ignore", invalid="ignore"):
+            delta = np.where(curvature < 0, 0.5 * (left - right) / curvature, 0.0)
+        return np.asarray(self.grid[peak] + np.clip(delta, -0.5, 0.5), dtype=np.float64)
 
 
 def _encode_complex(values: Complex) -> dict[str, Any]:
@@ -242,6 +269,7 @@ class EncoderSlipTracker:
         self._matched: Complex | None = None
         self._reference: SlipReference | None = None
         self._history = [0.0] * (_PERSIST - 1)
+        self._search: LagSearch | None = None
         self.enabled: bool | None = None
         """None while learning; then whether jumps are detected for this asset."""
         self.noise: float | None = None
@@ -358,28 +386,63 @@ class EncoderSlipTracker:
 
     def _track_part(self, spectra: Complex, reference: SlipReference) -> NDArray[np.bool_]:
         """Lags against the current filter, the persistence decision, then the reference update."""
-        assert self._matched is not None and self._p is not None
-        coarse = lags(
-            spectra, self._matched, samples_per_rev=self._p, centre=self.offset, window=self._window
-        )
-        found = reference.refine(spectra[:, reference.bins], coarse)
-        jumped = np.zeros(found.shape[0], dtype=np.bool_)
-        offsets = np.zeros(found.shape[0], dtype=np.int64)
-        keep = np.zeros(found.shape[0], dtype=np.bool_)
-        for i, lag in enumerate(found.tolist()):
-            recent = [*self._history, lag - self.offset]
-            step = int(np.rint(sorted(recent)[len(recent) // 2]))
+        coarse = self._lag_search()(spectra)
+        lines = spectra[:, reference.bins]
+        found = reference.refine(lines, coarse)
+        jumped, offsets, keep = self._decide(found.tolist())
+        aligned = lines * np.exp(-1j * np.outer(offsets, reference.omega))
+        if reference.add(aligned, keep):
+            self._matched = reference.matched(self._p_checked // 2 + 1)
+        return jumped
+
+    @property
+    def _p_checked(self) -> int:
+        assert self._p is not None
+        return self._p
+
+    def _lag_search(self) -> LagSearch:
+        """The search against the current filter and offset (rebuilt when either moves)."""
+        assert self._matched is not None
+        search = self._search
+        if search is None or search.matched is not self._matched or search.centre != self.offset:
+            search = LagSearch(
+                self._matched,
+                samples_per_rev=self._p_checked,
+                centre=self.offset,
+                window=self._window,
+            )
+            self._search = search
+        return search
+
+    def _decide(
+        self, found: list[float]
+    ) -> tuple[NDArray[np.bool_], NDArray[np.int64], NDArray[np.bool_]]:
+        """The persistence rule row by row: jumped, the offset after each row, rows to learn on.
+
+        Plain floats, not numpy scalars: ``round`` rounds half to even, as
+        ``numpy.rint`` does, and the median of three is the middle of their sort.
+        """
+        count = len(found)
+        jumped = [False] * count
+        offsets = [0] * count
+        keep = [False] * count
+        history, offset = self._history, self.offset
+        for i, lag in enumerate(found):
+            recent = [*history, lag - offset]
+            step = round(sorted(recent)[len(recent) // 2])
             if step != 0:
-                self.offset += step
+                offset += step
                 recent = [d - step for d in recent]
                 jumped[i] = True
-            self._history = recent[1:]
-            offsets[i] = self.offset
+            history = recent[1:]
+            offsets[i] = offset
             keep[i] = abs(recent[-1]) <= 0.5
-        aligned = spectra[:, reference.bins] * np.exp(-1j * np.outer(offsets, reference.omega))
-        if reference.add(aligned, keep):
-            self._matched = reference.matched(self._p // 2 + 1)
-        return jumped
+        self._history, self.offset = history, offset
+        return (
+            np.array(jumped, dtype=np.bool_),
+            np.array(offsets, dtype=np.int64),
+            np.array(keep, dtype=np.bool_),
+        )
 
     # -- state -------------------------------------------------------------------
 
@@ -398,9 +461,20 @@ class EncoderSlipTracker:
             "calibration": None
             if self._calibration is None
             else _encode_complex(self._calibration),
-            "matched": None if self._matched is None else _encode_complex(self._matched),
+            "matched": None
+            if self._matched is None or self._filter_derived()
+            else _encode_complex(self._matched),
             "reference": None if self._reference is None else self._reference.to_state(),
         }
+
+    def _filter_derived(self) -> bool:
+        """True when the filter is the seeded reference's (`SlipReference.matched`): not stored.
+
+        The tracker sets it so at the end of calibration and of every epoch,
+        and restores the reference's template and moment exactly, so the
+        filter recomputed on restore is the one in memory at the save.
+        """
+        return self._reference is not None and self._reference.seeded
 
     def restore_state(self, state: Mapping[str, Any]) -> None:
         """Restore `save_state` output; raises `StateError` if it does not fit.
@@ -415,7 +489,7 @@ class EncoderSlipTracker:
         epoch what version 1 would have flagged.
         """
         version = state.get("version")
-        if version not in (1, _STATE_VERSION):
+        if version not in _VERSIONS:
             raise StateError(f"encoder-slip state version {version!r}")
         try:
             p = state["samples_per_rev"]
@@ -431,6 +505,9 @@ class EncoderSlipTracker:
             self._lag_count = int(state["lag_count"])
             self._lag_sumsq = float(state["lag_sumsq"])
             self._reference, self._history = self._restore_tracking(state, version)
+            if self._matched is None and self._filter_derived() and self._p is not None:
+                assert self._reference is not None
+                self._matched = self._reference.matched(self._p // 2 + 1)
         except (KeyError, TypeError, ValueError) as exc:
             raise StateError(f"encoder-slip state is incomplete: {exc}") from exc
         if self.enabled and (self._matched is None or self._reference is None):
@@ -441,9 +518,11 @@ class EncoderSlipTracker:
     ) -> tuple[SlipReference | None, list[float]]:
         """The reference and lag history of a state (version 1: seeded afresh, see above)."""
         quiet = [0.0] * (_PERSIST - 1)
-        if self._p is None or self._matched is None:
+        stored_filter = self._matched is not None or (version == _STATE_VERSION and self.enabled)
+        if self._p is None or not stored_filter:
             return None, quiet
-        if version == 1:
+        if version == 1:  # a filter of its own: only a version-3 one may be left out
+            assert self._matched is not None
             return SlipReference(np.flatnonzero(self._matched), self._p, None, None, 0), quiet
         history = [float(d) for d in state["history"]]
         if len(history) != _PERSIST - 1 or not all(np.isfinite(history)):

@@ -300,8 +300,7 @@ def static_faults(block: Block, config: SensorFaultConfig) -> NDArray[np.uint8]:
     at_high = block >= high[:, None] - band
     at_low = block <= low[:, None] + band
     pinned = np.count_nonzero(at_high, axis=1) + np.count_nonzero(at_low, axis=1) - 2
-    repeats = (block[:, 1:] == block[:, :-1]) & ~(at_high[:, 1:] | at_low[:, 1:])
-    long_run = _longest_run(repeats) + 1 >= config.flat_run(p)
+    long_run = _has_long_run(block, at_high | at_low, config.flat_run(p))
     many_pinned = pinned >= config.clip_samples(p)
     # The converter-step guard sorts each row: the costliest test, so only for the
     # rows the cheap tests single out (it only ever clears a candidate).
@@ -323,6 +322,22 @@ def _resolution(block: Block) -> NDArray[np.float64]:
     """Each row's smallest step between distinct values (its converter step); inf if constant."""
     gaps = np.diff(np.sort(block, axis=1), axis=1)
     return np.asarray(np.where(gaps > 0, gaps, np.inf).min(axis=1, initial=np.inf))
+
+
+def _has_long_run(block: Block, extreme: NDArray[np.bool_], run: int) -> NDArray[np.bool_]:
+    """True for rows holding ``run`` identical consecutive samples away from their extremes.
+
+    The run-length test (two passes of cumulative sums over every sample)
+    cost as much as the rest of the screen, and almost every revolution has
+    only a handful of equal neighbours: a row with fewer than ``run - 1``
+    repeats in all cannot hold such a run, so only the others are measured.
+    """
+    repeats = (block[:, 1:] == block[:, :-1]) & ~extreme[:, 1:]
+    long_run = np.zeros(block.shape[0], dtype=np.bool_)
+    maybe = np.flatnonzero(np.count_nonzero(repeats, axis=1) + 1 >= run)
+    if maybe.size:
+        long_run[maybe] = _longest_run(repeats[maybe]) + 1 >= run
+    return long_run
 
 
 def _longest_run(flags: NDArray[np.bool_]) -> NDArray[np.int64]:
@@ -388,7 +403,9 @@ class SensorFaultCheck:
         codes = static_faults(block, self.config)
         if self.pulse is not None:
             clean = np.flatnonzero(codes == 0)
-            jumped = self.pulse.observe(block[clean])
+            # every row clean (the usual block): the block itself, not a copy of it
+            rows = block if clean.shape[0] == block.shape[0] else block[clean]
+            jumped = self.pulse.observe(rows)
             codes[clean[jumped]] = SensorFault.MISSED_PULSE.code
         return FaultReport(first=first, codes=codes)
 

@@ -31,6 +31,7 @@ def test_example_file_loads() -> None:
     assert config.batch == BatchConfig(16, 0.5)
     assert config.buffer == BufferConfig(4096)
     assert config.connect_timeout_seconds == 30.0
+    assert config.heartbeat_seconds == 10.0 and config.ack_timeout_seconds == 30.0
 
 
 def test_defaults() -> None:
@@ -45,6 +46,22 @@ def test_defaults() -> None:
         config.asset = "other"  # type: ignore[misc]
     with pytest.raises(TypeError):
         config.source.options["type"] = "x"  # type: ignore[index]
+
+
+def test_heartbeat_and_ack_bound_defaults_sit_between_the_server_and_the_proxy() -> None:
+    config = parse_config(MINIMAL, "a.yaml")
+    haproxy_example_timeout = 50.0  # Debian's haproxy.cfg: timeout client/server 50000 ms
+    server_batch_deadline = 5.0  # gearwatch.server.detector_runner.DEFAULT_DEADLINE_SECONDS
+    assert config.heartbeat_seconds is not None and config.ack_timeout_seconds is not None
+    assert config.heartbeat_seconds <= haproxy_example_timeout / 3
+    assert config.ack_timeout_seconds >= 6 * server_batch_deadline
+
+
+def test_heartbeat_and_ack_bound_are_read_and_null_turns_them_off() -> None:
+    config = parse_config({**MINIMAL, "heartbeat_seconds": 2.5, "ack_timeout_seconds": 12}, "a")
+    assert (config.heartbeat_seconds, config.ack_timeout_seconds) == (2.5, 12.0)
+    off = parse_config({**MINIMAL, "heartbeat_seconds": None, "ack_timeout_seconds": None}, "a")
+    assert off.heartbeat_seconds is None and off.ack_timeout_seconds is None
 
 
 def test_null_connect_timeout_retries_for_ever() -> None:
@@ -71,6 +88,12 @@ def test_null_connect_timeout_retries_for_ever() -> None:
         ({"buffer": {"max_revolutions": 8}}, "buffer.max_revolutions", "batch.revolutions"),
         ({"connect_timeout_seconds": "soon"}, "connect_timeout_seconds", "positive"),
         ({"agent_id": 5}, "agent_id", "string"),
+        ({"heartbeat_seconds": 0}, "heartbeat_seconds", "positive"),
+        ({"heartbeat_seconds": "10s"}, "heartbeat_seconds", "positive"),
+        ({"heartbeat_seconds": True}, "heartbeat_seconds", "positive"),
+        ({"ack_timeout_seconds": -1}, "ack_timeout_seconds", "positive"),
+        ({"ack_timeout_seconds": float("inf")}, "ack_timeout_seconds", "positive"),
+        ({"heartbeat": 10}, "the top level", "unknown key"),
         ({"sever": "x:1"}, "the top level", "unknown key"),
     ],
 )

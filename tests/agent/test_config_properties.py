@@ -33,6 +33,8 @@ AGENT_TOP = (
     "batch",
     "buffer",
     "connect_timeout_seconds",
+    "heartbeat_seconds",
+    "ack_timeout_seconds",
     "tls",
     "token_file",
 )

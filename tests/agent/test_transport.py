@@ -255,7 +255,7 @@ def test_unacked_frames_are_resent_after_a_server_restart_on_the_same_port() -> 
     assert first.sequences == list(range(8))
     assert second.sequences == list(range(8, 20))  # each revolution applied once
     assert result.acknowledged == 20 and result.sent == 20
-    assert result.resent >= 4 and result.reconnects >= 1
+    assert result.resent >= 4 and result.reconnects == 1  # one outage, one stream re-established
 
 
 def test_committed_but_unacked_frames_are_not_resent() -> None:
@@ -289,7 +289,8 @@ def test_unreachable_server_fails_after_the_connect_timeout() -> None:
     with pytest.raises(ServerUnreachableError, match="cannot stream") as info:
         run_bounded(c, blocks(3))
     assert info.value.code is grpc.StatusCode.UNAVAILABLE
-    assert c.result().reconnects >= 1
+    # Never connected: every attempt failed, and none re-established a stream.
+    assert c.result().failed_attempts >= 1 and c.result().reconnects == 0
 
 
 def test_invalid_argument_is_fatal_without_retry() -> None:

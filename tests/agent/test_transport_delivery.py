@@ -6,8 +6,7 @@ import contextlib
 import random
 import socket
 import threading
-from collections.abc import Iterator, Sequence
-from concurrent import futures
+from collections.abc import Awaitable, Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,8 +18,9 @@ import pytest
 from gearwatch.agent.disk_buffer import DiskBuffer
 from gearwatch.agent.sources import RevolutionBlock
 from gearwatch.agent.transport import RETRYABLE, Backoff, StreamClient, TransportError
+from gearwatch.server.admin_service import AssetStatusData
 from gearwatch.server.frames import Rejection, ValidFrame
-from gearwatch.server.grpc_service import IngestServicer
+from gearwatch.server.grpc_service import build_grpc_server
 from gearwatch.v1 import ingest_pb2
 
 TIMEOUT = 10.0
@@ -66,33 +66,53 @@ class Sink:
         pass
 
 
+class NoAdmin:
+    def relearn(self, asset: str) -> bool:
+        return False
+
+    def status(self) -> list[AssetStatusData]:
+        return []
+
+
+class FailFirst(grpc.aio.ServerInterceptor):  # type: ignore[misc]
+    """Ends the first ``failures`` Ingest streams with status ``fail``; counts every stream."""
+
+    def __init__(self, fail: grpc.StatusCode | None, failures: int) -> None:
+        self.fail = fail
+        self.failures = failures
+        self.calls = [0]
+
+    async def intercept_service(
+        self, continuation: Callable[[Any], Awaitable[Any]], details: Any
+    ) -> Any:
+        if details.method == "/gearwatch.v1.Ingest/Stream":
+            self.calls[0] += 1
+            fail = self.fail
+            if fail is not None and self.calls[0] <= self.failures:
+
+                async def abort(requests: Any, context: grpc.aio.ServicerContext[Any, Any]) -> None:
+                    await context.abort(fail, f"test: {fail.name}")
+
+                return grpc.stream_stream_rpc_method_handler(
+                    abort,
+                    request_deserializer=ingest_pb2.AgentMessage.FromString,
+                    response_serializer=ingest_pb2.ServerMessage.SerializeToString,
+                )
+        return await continuation(details)
+
+
 @contextlib.contextmanager
 def serve(
     sink: Sink, *, fail: grpc.StatusCode | None = None, failures: int = 0, port: int = 0
 ) -> Iterator[tuple[int, list[int]]]:
-    """An Ingest server whose first ``failures`` streams end with status ``fail``."""
-    ingest = IngestServicer(sink, max_streams=4)
-    calls = [0]
-
-    def stream(requests: Iterator[Any], context: grpc.ServicerContext) -> Iterator[Any]:
-        calls[0] += 1
-        if fail is not None and calls[0] <= failures:
-            context.abort(fail, f"test: {fail.name}")
-        yield from ingest.stream(requests, context)
-
-    handler = grpc.stream_stream_rpc_method_handler(
-        stream,
-        request_deserializer=ingest_pb2.AgentMessage.FromString,
-        response_serializer=ingest_pb2.ServerMessage.SerializeToString,
+    """A real gearwatch server whose first ``failures`` streams end with status ``fail``."""
+    failing = FailFirst(fail, failures)
+    server, _, bound = build_grpc_server(
+        sink, NoAdmin(), f"127.0.0.1:{port}", max_streams=4, interceptors=[failing]
     )
-    server = grpc.server(
-        futures.ThreadPoolExecutor(max_workers=8),
-        handlers=[grpc.method_handlers_generic_handler("gearwatch.v1.Ingest", {"Stream": handler})],
-    )
-    bound = server.add_insecure_port(f"127.0.0.1:{port}")
     server.start()
     try:
-        yield bound, calls
+        yield bound, failing.calls
     finally:
         server.stop(0).wait(TIMEOUT)
 
@@ -150,7 +170,8 @@ def test_a_transient_failure_is_retried_with_backoff(code: grpc.StatusCode) -> N
     sink = Sink()
     with serve(sink, fail=code, failures=3) as (port, calls):
         result = run_bounded(client(port), blocks(10))
-    assert calls[0] == 4 and result.reconnects == 3
+    # Three attempts failed before any stream worked: no stream was re-established.
+    assert calls[0] == 4 and result.failed_attempts == 3 and result.reconnects == 0
     assert sink.applied == list(range(10))
 
 

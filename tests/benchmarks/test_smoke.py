@@ -63,6 +63,19 @@ def test_detectors_and_memory_write_the_table_and_the_json(tmp_path: Path) -> No
     assert set(detectors["ratio_vs_kalman_loop"]) == set(rates) - {"kalman_loop"}
     # the loop baseline computes the same σ_r² as the fast filter, so the ratio is fair
     assert detectors["loop_vs_filter_max_relative_difference"] < 1e-6
+    # the default pipeline's detectors against its budget, beside the previous default
+    pipelines = detectors["pipelines"]
+    assert pipelines["default"]["detectors"] == ["optimal_filter", "gear_health"]
+    assert pipelines["previous"]["detectors"] == [
+        "optimal_filter",
+        "kurtosis",
+        "cepstrum",
+        "gear_health",
+    ]
+    for name in ("default", "previous"):
+        for block in (16, 8):
+            assert _is_number(pipelines[name][f"us_per_revolution_block_{block}"])
+    assert isinstance(pipelines["target_met"], bool)
 
     memory = results["memory"]
     assert _is_number(memory["traced_bytes_per_asset"])
@@ -87,7 +100,7 @@ def test_the_profile_runs_the_server_over_grpc_and_writes_its_listing(tmp_path: 
     assert all(_is_number(share) for share in profile["shares"].values())
     listing = (tmp_path / "results_profile.txt").read_text()
     assert "top 30 by tottime" in listing
-    assert "grpc_service.py" in listing  # the server's own threads were profiled
+    assert "ingest_stream.py" in listing or "grpc_service.py" in listing  # the server's own code
     assert "Profile of the server" in stdout
 
 
@@ -101,5 +114,9 @@ def test_commit_reports_bytes_per_batch_and_assets_per_fsync(tmp_path: Path) -> 
         assert 1 <= figures["records_per_transaction"] <= figures["assets"]
         assert _is_number(figures["bytes_per_asset_batch"])
         assert _is_number(figures["whole_record_bytes"])
+    mid = commit["at_window_end"]
+    assert mid["records"] == mid["assets"] * mid["batches_per_asset"]
+    assert set(commit["detector_bytes_per_asset_batch"]) == {"as_fed", "at_window_end"}
+    assert all(_is_number(v) for v in commit["detector_bytes_per_asset_batch"].values())
     assert {row["benchmark"][0] for row in results["table"]} == {"6"}
     assert "kB/asset·batch" in stdout

@@ -32,6 +32,8 @@ import yaml
 
 __all__ = [
     "ALERTMANAGER_EXAMPLE",
+    "BASELINES_PANEL",
+    "BASELINE_DETECTORS",
     "DASHBOARDS_DIR",
     "DATASOURCE_UID",
     "EXPORTED_METRICS",
@@ -66,6 +68,12 @@ DASHBOARDS_DIR = GRAFANA_DIR / "dashboards"
 
 DATASOURCE_UID = "gearwatch-prometheus"
 """The fixed uid of the provisioned data source every panel refers to."""
+
+BASELINE_DETECTORS = ("kurtosis", "cepstrum")
+"""The paper's baselines: run only where a pipeline lists them (not the default pipeline)."""
+
+BASELINES_PANEL = "Baseline scores against S_d (kurtosis, cepstrum: when configured)"
+"""The asset panel of `BASELINE_DETECTORS`: empty unless the asset's pipeline lists one."""
 
 # The metric contract of the server (the names it exports, nothing else). A
 # rename on either side must fail a test, so this list is spelled out here
@@ -228,10 +236,21 @@ class PanelQuery:
 
 
 def panel_queries(
-    asset: str = "gearbox-01", directory: Path = DASHBOARDS_DIR
+    asset: str = "gearbox-01",
+    directory: Path = DASHBOARDS_DIR,
+    scope: dict[str, str] | None = None,
 ) -> Iterator[PanelQuery]:
-    """Every panel target of every dashboard, with ``$asset`` set to ``asset``, the scope "All"."""
-    variables = {**_BUILTINS, **dict.fromkeys(SCOPE_VARIABLES, ".*"), "asset": asset}
+    """Every panel target of every dashboard, with ``$asset`` set to ``asset``.
+
+    The scope variables (`SCOPE_VARIABLES`) are "All" (``.*``) unless ``scope``
+    gives some of them a value (a regex, as Grafana substitutes a choice).
+    """
+    variables = {
+        **_BUILTINS,
+        **dict.fromkeys(SCOPE_VARIABLES, ".*"),
+        **(scope or {}),
+        "asset": asset,
+    }
     for dashboard in load_dashboards(directory).values():
         for panel in iter_panels(dashboard):
             for target in panel.get("targets", []):

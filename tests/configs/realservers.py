@@ -257,13 +257,23 @@ _SERVER_READY = re.compile(r"\(port (\d+)\), metrics http://[^\s/]+:(\d+)/metric
 
 
 def start_gearwatch_server(
-    procs: ProcessGroup, *, state: Path, name: str = "gearwatch-server"
+    procs: ProcessGroup,
+    *,
+    state: Path,
+    name: str = "gearwatch-server",
+    config: Path | None = None,
 ) -> GearwatchServer:
-    """``gearwatch-server`` on ports 0 of 127.0.0.1; waits for the line naming its ports."""
+    """``gearwatch-server`` on ports 0 of 127.0.0.1; waits for the line naming its ports.
+
+    ``config`` is a server configuration file (``--config``; e.g. assets with
+    their own pipelines); its addresses and state path are overridden by the
+    flags, so the ports are still the system's choice.
+    """
     process = procs.start(
         name,
         [
             console_script("gearwatch-server"),
+            *(["--config", str(config)] if config is not None else []),
             "--grpc-listen",
             f"{LOOPBACK}:0",
             "--metrics-listen",

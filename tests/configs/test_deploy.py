@@ -18,6 +18,7 @@ from tests.configs.dashboards import REPO
 
 DEPLOY = REPO / "deploy"
 SERVER_UNIT = DEPLOY / "systemd" / "gearwatch-server.service"
+REPLICA_UNIT = DEPLOY / "systemd" / "gearwatch-server@.service"
 AGENT_UNIT = DEPLOY / "systemd" / "gearwatch-agent@.service"
 SYSUSERS = DEPLOY / "sysusers.d" / "gearwatch.conf"
 AGENT_EXAMPLE = DEPLOY / "agents" / "gearbox-01.example.yaml"
@@ -64,7 +65,7 @@ def value(unit: Unit, section: str, key: str) -> str:
     return found[0]
 
 
-@pytest.mark.parametrize("path", [SERVER_UNIT, AGENT_UNIT], ids=lambda p: p.name)
+@pytest.mark.parametrize("path", [SERVER_UNIT, REPLICA_UNIT, AGENT_UNIT], ids=lambda p: p.name)
 def test_unit_is_hardened(path: Path) -> None:
     unit = parse_unit(path)
     assert {"Unit", "Service", "Install"} <= set(unit)
@@ -103,6 +104,50 @@ def test_server_unit_runs_the_server_with_its_config() -> None:
     assert argv[1:] == ["--config", "/etc/gearwatch/server.yaml"]
 
 
+def test_replica_unit_is_the_server_unit_with_its_own_addresses_and_state() -> None:
+    """``gearwatch-server@N``: replica N reads its addresses and state from ``N.env``."""
+    unit, server = parse_unit(REPLICA_UNIT), parse_unit(SERVER_UNIT)
+    env_file = "/etc/gearwatch/replicas/%i.env"
+    assert value(unit, "Service", "EnvironmentFile") == env_file
+    assert value(unit, "Unit", "AssertPathExists") == env_file
+    assert "%i" in value(unit, "Unit", "Description")
+    argv = shlex.split(value(unit, "Service", "ExecStart"))
+    assert argv[:3] == shlex.split(value(server, "Service", "ExecStart"))
+    assert argv[3:] == [
+        "--grpc-listen",
+        "${GEARWATCH_GRPC_LISTEN}",
+        "--metrics-listen",
+        "${GEARWATCH_METRICS_LISTEN}",
+        "--state",
+        "${GEARWATCH_STATE}",
+    ]
+    assert value(unit, "Service", "StateDirectory") == "gearwatch/replica-%i"
+    assert value(unit, "Service", "ReadWritePaths").split() == ["/var/lib/gearwatch/replica-%i"]
+    # Everything else, hardening included, is the single server's.
+    own = {"EnvironmentFile", "ExecStart", "StateDirectory", "ReadWritePaths"}
+    assert [kv for kv in unit["Service"] if kv[0] not in own] == [
+        kv for kv in server["Service"] if kv[0] not in own
+    ]
+
+
+def test_replica_env_files_fill_the_unit(tmp_path: Path) -> None:
+    """Each example env file sets exactly what the unit reads, its state in its own directory."""
+    names = sorted(path.stem for path in (DEPLOY / "replicas").glob("*.env"))
+    assert len(names) >= 2
+    used = set(re.findall(r"\$\{(\w+)\}", value(parse_unit(REPLICA_UNIT), "Service", "ExecStart")))
+    listens = []
+    for name in names:
+        text = (DEPLOY / "replicas" / f"{name}.env").read_text(encoding="utf-8")
+        env = dict(
+            line.split("=", 1) for line in text.splitlines() if line and not line.startswith("#")
+        )
+        assert set(env) == used, name
+        state = Path(env["GEARWATCH_STATE"])
+        assert state.parent == Path(f"/var/lib/gearwatch/replica-{name}"), state
+        listens += [env["GEARWATCH_GRPC_LISTEN"], env["GEARWATCH_METRICS_LISTEN"]]
+    assert len(listens) == len(set(listens)), "two replicas on one address"
+
+
 def test_agent_unit_is_a_template_on_the_asset_id() -> None:
     unit = parse_unit(AGENT_UNIT)
     argv = shlex.split(value(unit, "Service", "ExecStart"))
@@ -130,7 +175,7 @@ def _units_with_fake_binaries(tmp_path: Path) -> list[Path]:
     for name in ("gearwatch-server", "gearwatch-agent"):
         (bin_dir / name).write_text("#!/bin/sh\nexit 0\n")
         (bin_dir / name).chmod(0o755)
-    for source in (SERVER_UNIT, AGENT_UNIT):
+    for source in (SERVER_UNIT, REPLICA_UNIT, AGENT_UNIT):
         text = re.sub(
             r"^ExecStart=\S*/(gearwatch-\w+)",
             lambda m: f"ExecStart={bin_dir}/{m.group(1)}",
@@ -138,7 +183,11 @@ def _units_with_fake_binaries(tmp_path: Path) -> list[Path]:
             flags=re.MULTILINE,
         )
         (tmp_path / source.name).write_text(text, encoding="utf-8")
-    return [tmp_path / SERVER_UNIT.name, tmp_path / "gearwatch-agent@gearbox-01.service"]
+    return [
+        tmp_path / SERVER_UNIT.name,
+        tmp_path / "gearwatch-server@1.service",
+        tmp_path / "gearwatch-agent@gearbox-01.service",
+    ]
 
 
 def _systemd_analyze() -> str:
@@ -163,7 +212,14 @@ def test_systemd_analyze_verify(tmp_path: Path) -> None:
     assert "gearwatch" not in result.stderr, result.stderr
 
 
-@pytest.mark.parametrize("unit", ["gearwatch-server.service", "gearwatch-agent@gearbox-01.service"])
+@pytest.mark.parametrize(
+    "unit",
+    [
+        "gearwatch-server.service",
+        "gearwatch-server@1.service",
+        "gearwatch-agent@gearbox-01.service",
+    ],
+)
 def test_systemd_exposure_is_low(tmp_path: Path, unit: str) -> None:
     """`systemd-analyze security` scores the sandbox; 0 is locked down, 10 is exposed."""
     analyze = _systemd_analyze()

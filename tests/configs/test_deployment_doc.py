@@ -78,7 +78,7 @@ def test_the_alerts_table_lists_every_alert_with_its_severity_and_debounce(doc: 
         for window in re.findall(r"\[(\d+[smh])\]", rule["expr"]):
             said = (_minutes(window), _minutes(window).replace(" ", "-").rstrip("s"))
             assert any(w in fires_when for w in said), (name, window, fires_when)
-    assert len(shipped) + len([r for r in _rules() if "record" in r]) == 13
+    assert len(shipped) + len([r for r in _rules() if "record" in r]) == 15
 
 
 def test_every_alert_has_a_runbook_section(doc: str) -> None:

@@ -10,7 +10,10 @@ from typing import Any
 import pytest
 import yaml
 
+from gearwatch.server.pipeline_config import DEFAULT_PIPELINE
 from tests.configs.dashboards import (
+    BASELINE_DETECTORS,
+    BASELINES_PANEL,
     DASHBOARDS_DIR,
     DATASOURCE_UID,
     GRAFANA_DIR,
@@ -145,7 +148,7 @@ def test_sensor_faults_dropped_frames_and_severity_have_panels(
 ) -> None:
     exprs = _panel_exprs(dashboards[name])
     wanted = {
-        "Sensor faults": "asset_kind:gearwatch_sensor_faults:rate5m",
+        "Sensor faults": "gearwatch_sensor_faults_total",
         "Dropped frames": "gearwatch_frames_dropped_total",
         "Severity": "gearwatch_severity_ratio",
     }
@@ -184,14 +187,55 @@ def test_every_asset_panel_selects_the_asset(dashboards: dict[str, dict[str, Any
 
 
 def test_asset_dashboard_shows_the_papers_quantities(dashboards: dict[str, dict[str, Any]]) -> None:
-    panels = list(iter_panels(dashboards[ASSET]))
-    exprs = {p["title"]: " ".join(t["expr"] for t in p["targets"]) for p in panels}
-    (sigma,) = (title for title in exprs if title.startswith("σ_r² against S_d"))
-    assert "gearwatch_residual_variance" in exprs[sigma] and "gearwatch_threshold" in exprs[sigma]
-    timelines = [p for p in panels if p["type"] == "state-timeline"]
+    """σ_r² and gear_health's score against S_d, the C_dd timeline, and the two baselines."""
+    panels = {p["title"]: p for p in iter_panels(dashboards[ASSET])}
+    exprs = {title: [t["expr"] for t in p["targets"]] for title, p in panels.items()}
+    for title, series, detector in (
+        ("σ_r² against S_d (optimal_filter)", "gearwatch_residual_variance", "optimal_filter"),
+        ("gear_health score against S_d", "gearwatch_score", "gear_health"),
+    ):
+        assert title in panels, sorted(panels)
+        selector = f'{{asset="$asset", detector="{detector}", {SCOPE}}}'
+        assert exprs[title] == [
+            f"max without (instance, pod, replica) ({series}{selector})",
+            f"max without (instance, pod, replica) (gearwatch_threshold{selector})",
+        ], exprs[title]
+    timelines = [p for p in panels.values() if p["type"] == "state-timeline"]
     assert any("gearwatch_cdd" in t["expr"] for p in timelines for t in p["targets"])
-    for detector in ("kurtosis", "cepstrum"):
-        assert any(f'detector="{detector}"' in e and "gearwatch_score" in e for e in exprs.values())
+    # The baselines: one panel, whichever of the two the pipeline runs, named in its
+    # title and said to be empty on the default pipeline.
+    baselines = panels[BASELINES_PANEL]
+    assert all(detector in BASELINES_PANEL for detector in BASELINE_DETECTORS)
+    selector = f'{{asset="$asset", detector=~"{"|".join(BASELINE_DETECTORS)}", {SCOPE}}}'
+    assert exprs[BASELINES_PANEL] == [
+        f"max without (instance, pod, replica) (gearwatch_score{selector})",
+        f"max without (instance, pod, replica) (gearwatch_threshold{selector})",
+    ], exprs[BASELINES_PANEL]
+    assert [t["legendFormat"] for t in baselines["targets"]] == [
+        "{{detector}} score",
+        "{{detector}} S_d",
+    ]
+    assert "Empty unless the asset's pipeline lists them" in baselines["description"]
+    # No panel is left on one baseline alone (they are not in the default pipeline).
+    for title, queries in exprs.items():
+        for detector in BASELINE_DETECTORS:
+            assert not any(f'detector="{detector}"' in q for q in queries), title
+
+
+def test_every_default_detector_has_its_score_panel(dashboards: dict[str, dict[str, Any]]) -> None:
+    """Each detector a default deployment runs is drawn against its S_d; no baseline is one."""
+    against = [
+        t["expr"]
+        for p in iter_panels(dashboards[ASSET])
+        if "against S_d" in p["title"] and p["title"] != BASELINES_PANEL
+        for t in p["targets"]
+    ]
+    default = [spec.name for spec in DEFAULT_PIPELINE.detectors]
+    assert default and not set(default) & set(BASELINE_DETECTORS), default
+    for detector in default:
+        mine = [e for e in against if f'detector="{detector}"' in e]
+        assert any("gearwatch_threshold" in e for e in mine), f"{detector}: no S_d panel"
+        assert any("gearwatch_threshold" not in e for e in mine), f"{detector}: no score line"
 
 
 def test_fleet_dashboard_covers_the_fleet_view(dashboards: dict[str, dict[str, Any]]) -> None:
@@ -199,8 +243,8 @@ def test_fleet_dashboard_covers_the_fleet_view(dashboards: dict[str, dict[str, A
     for series in (
         "gearwatch_cdd",
         "gearwatch_learning_progress_ratio",
-        "asset:gearwatch_revolutions:rate5m",
-        "asset_reason:gearwatch_frames_rejected:rate5m",
+        "gearwatch_revolutions_total",
+        "gearwatch_frames_rejected_total",
     ):
         assert series in exprs, series
 

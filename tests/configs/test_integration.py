@@ -3,7 +3,12 @@
 Everything runs as it does in a deployment, on 127.0.0.1: ``gearwatch-server``
 fed by two ``gearwatch-agent`` processes streaming simulated gearboxes in real
 time (``faulty`` develops a tooth spall on day 2, ``healthy`` never does; 50
-revolutions per second, one simulated day per second), Debian's
+revolutions per second, one simulated day per second). ``faulty`` runs the
+default pipeline (`DEFAULT_PIPELINE`, the two paging detectors), as every
+asset of a default deployment does; the server's configuration file gives
+``healthy`` a pipeline that lists the paper's baselines as well
+(`HEALTHY_DETECTORS`), so the asset dashboard's baselines panel, empty on the
+default pipeline, is checked against real series too. Debian's
 ``prometheus`` scraping the server every second with the rules, and
 ``prometheus-alertmanager`` routing with the example's routes to a webhook
 receiver inside the test.
@@ -57,6 +62,8 @@ from gearwatch.cli.rule_durations import (
 from gearwatch.server.pipeline_config import DEFAULT_PIPELINE
 from tests.configs.dashboards import (
     ALERTMANAGER_EXAMPLE,
+    BASELINE_DETECTORS,
+    BASELINES_PANEL,
     PROMETHEUS_EXAMPLE,
     RULES_FILE,
     PanelQuery,
@@ -92,6 +99,9 @@ TIME_FACTOR = 60
 # The receivers of the Alertmanager example, by severity.
 PAGE_RECEIVER = "on-call"
 WARNING_RECEIVER = "maintenance"
+
+HEALTHY_DETECTORS = (*(spec.name for spec in DEFAULT_PIPELINE.detectors), *BASELINE_DETECTORS)
+"""The pipeline the server's configuration gives ``healthy``: the default one and the baselines."""
 
 CONDITION_TIMEOUT = 60.0
 
@@ -261,6 +271,22 @@ def agent_config(server: str, asset: str, *, spall_onset_day: float | None, seed
     return yaml.safe_dump(config, sort_keys=False)
 
 
+def server_config() -> dict[str, Any]:
+    """The server's configuration: ``healthy`` lists the baselines, other assets the default.
+
+    Addresses and the state file come from `start_gearwatch_server`'s flags.
+    """
+    return {"assets": {HEALTHY: {"detectors": list(HEALTHY_DETECTORS)}}}
+
+
+def detectors_of(asset: str) -> tuple[str, ...]:
+    """The detector instances `server_config` runs for ``asset``."""
+    pipelines = server_config()["assets"]
+    if asset in pipelines:
+        return tuple(pipelines[asset]["detectors"])
+    return tuple(spec.name for spec in DEFAULT_PIPELINE.detectors)
+
+
 def write_yaml(path: Path, data: dict[str, Any]) -> Path:
     path.write_text(yaml.safe_dump(data, allow_unicode=True, sort_keys=False), encoding="utf-8")
     return path
@@ -375,7 +401,11 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
             port=am_port,
         )
 
-        server = start_gearwatch_server(procs, state=root / "state.sqlite")
+        server = start_gearwatch_server(
+            procs,
+            state=root / "state.sqlite",
+            config=write_yaml(root / "server.yaml", server_config()),
+        )
         agent = console_script("gearwatch-agent")
         agents = {}
         for asset, spall, seed in ((FAULTY, SPALL_ONSET_DAY, 1), (HEALTHY, None, 2)):
@@ -414,13 +444,13 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
             progress = stack.prometheus.query(
                 f'gearwatch_learning_progress_ratio{{asset=~"{FAULTY}|{HEALTHY}"}}'
             )
-            return len(progress) == 2 * len(DEFAULT_PIPELINE.detectors) and all(
-                float(s["value"][1]) == 1 for s in progress
-            )
+            detectors = sorted((s["metric"]["asset"], s["metric"]["detector"]) for s in progress)
+            wanted = sorted((a, d) for a in (FAULTY, HEALTHY) for d in detectors_of(a))
+            return detectors == wanted and all(float(s["value"][1]) == 1 for s in progress)
 
         wait_for(
             both_monitoring,
-            what="both assets past learning in Prometheus (every default detector)",
+            what="both assets past learning in Prometheus (every detector of their pipelines)",
             timeout=CONDITION_TIMEOUT,
             diagnose=stack.diagnose,
         )
@@ -430,10 +460,16 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
 # --- the tests against the running stack ----------------------------------------------
 
 
-@pytest.mark.integration
-def test_every_dashboard_panel_query_returns_series(stack: Stack) -> None:
-    queries = list(panel_queries(asset=FAULTY))
-    assert len(queries) > 10, queries
+def test_the_stack_runs_the_baselines_on_the_healthy_asset_only() -> None:
+    """The premise of the panel tests: one asset on the default pipeline, one with baselines."""
+    assert set(detectors_of(FAULTY)).isdisjoint(BASELINE_DETECTORS), detectors_of(FAULTY)
+    assert set(BASELINE_DETECTORS) < set(detectors_of(HEALTHY)), detectors_of(HEALTHY)
+    assert set(detectors_of(FAULTY)) < set(detectors_of(HEALTHY))
+
+
+def _wait_for_series(stack: Stack, queries: list[PanelQuery], what: str) -> None:
+    """Wait until every one of ``queries`` returns series; fail naming the empty ones."""
+    assert queries, what
     empty: list[PanelQuery] = []
 
     def all_answered() -> bool:
@@ -442,7 +478,7 @@ def test_every_dashboard_panel_query_returns_series(stack: Stack) -> None:
 
     wait_for(
         all_answered,
-        what="every dashboard panel query to return series",
+        what=what,
         timeout=CONDITION_TIMEOUT,
         diagnose=lambda: (
             "panels without series:\n"
@@ -451,6 +487,38 @@ def test_every_dashboard_panel_query_returns_series(stack: Stack) -> None:
             + stack.diagnose()
         ),
     )
+
+
+@pytest.mark.integration
+def test_every_dashboard_panel_query_returns_series(stack: Stack) -> None:
+    """On the default pipeline every panel has series but the baselines', which has none.
+
+    The asset with the baselines in its pipeline has series in every panel,
+    the baselines' too: a score and an S_d line for each of the two.
+    """
+    queries = list(panel_queries(asset=FAULTY))
+    assert len(queries) > 10, queries
+    baselines = [q for q in queries if q.panel == BASELINES_PANEL]
+    assert [q.ref_id for q in baselines] == ["A", "B"], baselines
+    _wait_for_series(
+        stack,
+        [q for q in queries if q.panel != BASELINES_PANEL],
+        f"every dashboard panel query for {FAULTY} (default pipeline) to return series",
+    )
+    for query in baselines:  # described as empty unless the pipeline lists them
+        assert not stack.prometheus.query(query.expr), query
+
+    with_baselines = list(panel_queries(asset=HEALTHY))
+    _wait_for_series(
+        stack,
+        with_baselines,
+        f"every dashboard panel query for {HEALTHY} (pipeline with the baselines) to return series",
+    )
+    for query in (q for q in with_baselines if q.panel == BASELINES_PANEL):
+        series = stack.prometheus.query(query.expr)
+        drawn = sorted(s["metric"].get("detector", "") for s in series)
+        assert drawn == sorted(BASELINE_DETECTORS), (query.ref_id, series)
+        assert all(float(s["value"][1]) > 0 for s in series), series  # on the log axis
 
 
 def _show(capsys: pytest.CaptureFixture[str], title: str, item: dict[str, Any]) -> None:

@@ -27,6 +27,7 @@ from tests.configs.dashboards import (
     known_series,
     load_rules,
     metric_names,
+    recorded_names,
     require_tool,
 )
 
@@ -146,7 +147,28 @@ def _gear_health_only(rule: dict[str, Any]) -> None:
     rule["expr"] = rule["expr"].replace(PAGING, '{detector="gear_health"}')
 
 
+def _gauge_of_every_exporter(rule: dict[str, Any]) -> None:
+    # Drop the guard on the replicas that receive the asset: a replica that lost
+    # it keeps its C_dd = 1 frozen and holds the page of an asset since repaired.
+    guard = "and ignoring (detector)\n  (increase(gearwatch_revolutions_total[2m]) > 0)\n"
+    assert guard in rule["expr"], rule["expr"]
+    rule["expr"] = rule["expr"].replace(guard, "")
+
+
+def _silent_per_instance(rule: dict[str, Any]) -> None:
+    # The rule before replicas: each replica's own counter, so a replica that
+    # still exports an asset another one serves reports it silent.
+    rule["expr"] = (
+        "sum without (channel) (increase(gearwatch_revolutions_total[5m])) == 0\n"
+        "and\n"
+        "sum without (channel) (gearwatch_revolutions_total offset 5m)"
+    )
+
+
 FAULT_CASE = "a sustained fault pages after the debounce, with the asset label"
+FAILOVER_CASE = "a faulty asset moving from a killed replica to another keeps its page firing"
+FROZEN_CASE = "a replica still exporting an asset it lost holds neither the page"
+SILENT_EVERYWHERE_CASE = "an asset silent on every replica fires one silent alert"
 BOTH_CASE = "gear_health pages alone and is named; both detectors give two alerts"
 SILENT_CASE = "a silent agent fires after the configured time"
 
@@ -214,31 +236,67 @@ MUTATIONS: dict[str, tuple[str, Callable[[dict[str, Any]], None], str]] = {
         _without_for,
         "an agent refused continuously fires",
     ),
+    "GearToothFault on the gauge of every exporter": (
+        "GearToothFault",
+        _gauge_of_every_exporter,
+        FROZEN_CASE,
+    ),
+    "GearwatchAgentSilent per instance": (
+        "GearwatchAgentSilent",
+        _silent_per_instance,
+        SILENT_EVERYWHERE_CASE,
+    ),
 }
+
+# mutation of the whole file -> (how the text is changed, the alert, the case that catches it)
+FILE_MUTATIONS: dict[str, tuple[Callable[[str], str], str, str]] = {
+    # Every aggregation keeps `instance` again: the rules as they were before
+    # replicas, under which a failover resolves the page and re-fires it later.
+    "per instance everywhere": (
+        lambda text: text.replace("without (instance, pod, replica", "without (pod, replica"),
+        "GearToothFault",
+        FAILOVER_CASE,
+    ),
+}
+
+
+def _assert_caught(promtool: str, tmp_path: Path, text: str, name: str, case: str) -> None:
+    """``text`` as the rules file must load, and fail the unit test ``case`` on alert ``name``."""
+    shutil.copytree(PROMETHEUS_DIR, tmp_path, dirs_exist_ok=True)
+    mutated_file = tmp_path / RULES_FILE.name
+    mutated_file.write_text(text, encoding="utf-8")
+    checked = run(promtool, "check", "rules", mutated_file)
+    assert checked.returncode == 0, f"the mutation broke the file itself:\n{checked.stdout}"
+    tested = run(promtool, "test", "rules", *promtool_tests(tmp_path / "tests"))
+    output = tested.stdout + tested.stderr
+    assert tested.returncode != 0, f"promtool unit tests still pass:\n{output}"
+    assert f"alertname: {name}" in output, output
+    failed_cases = re.findall(r"^\s*name: (.*),$", output, flags=re.MULTILINE)
+    assert any(case in failed for failed in failed_cases), (case, failed_cases)
 
 
 @pytest.mark.parametrize("mutation", sorted(MUTATIONS))
 def test_unit_tests_fail_on_a_weakened_rule(promtool: str, tmp_path: Path, mutation: str) -> None:
     """A copy of the rules with one alert weakened must still load but fail its unit tests."""
     name, mutate, case = MUTATIONS[mutation]
-    shutil.copytree(PROMETHEUS_DIR, tmp_path, dirs_exist_ok=True)
     rules = load_rules(RULES_FILE)
     weakened = copy.deepcopy(rules)
     mutate(alert(weakened, name))
     assert weakened != rules
-    mutated_file = tmp_path / RULES_FILE.name
-    mutated_file.write_text(
-        yaml.safe_dump(weakened, allow_unicode=True, sort_keys=False), encoding="utf-8"
-    )
+    text = yaml.safe_dump(weakened, allow_unicode=True, sort_keys=False)
+    _assert_caught(promtool, tmp_path, text, name, case)
 
-    checked = run(promtool, "check", "rules", mutated_file)
-    assert checked.returncode == 0, f"the mutation broke the file itself:\n{checked.stdout}"
-    tested = run(promtool, "test", "rules", *promtool_tests(tmp_path / "tests"))
-    output = tested.stdout + tested.stderr
-    assert tested.returncode != 0, f"promtool unit tests still pass with {mutation!r}:\n{output}"
-    assert f"alertname: {name}" in output, output
-    failed_cases = re.findall(r"^\s*name: (.*),$", output, flags=re.MULTILINE)
-    assert any(case in failed for failed in failed_cases), (case, failed_cases)
+
+@pytest.mark.parametrize("mutation", sorted(FILE_MUTATIONS))
+def test_unit_tests_fail_on_rules_that_follow_the_replica(
+    promtool: str, tmp_path: Path, mutation: str
+) -> None:
+    """Rules that keep `instance` again (issue #14 item 5) must fail the failover tests."""
+    change, name, case = FILE_MUTATIONS[mutation]
+    shipped = RULES_FILE.read_text(encoding="utf-8")
+    text = change(shipped)
+    assert text != shipped
+    _assert_caught(promtool, tmp_path, text, name, case)
 
 
 # --- the rules file itself ---------------------------------------------------
@@ -255,6 +313,85 @@ def test_alerts_are_camel_case_with_severity_and_annotations() -> None:
         for key in ("summary", "description", "runbook"):
             assert annotations.get(key), f"{name}: no {key} annotation"
         assert "$labels.asset" in annotations["summary"] or name in SERVER_WIDE, name
+
+
+REPLICA_LABELS = ("instance", "pod", "replica")
+"""The labels that name a server replica (docs/scale-out.md)."""
+
+
+def _groupings(expr: str) -> list[tuple[str, set[str]]]:
+    """Every ``without``/``by``/``on``/``ignoring`` clause of an expression, with its labels."""
+    return [
+        (word, {label.strip() for label in labels.split(",") if label.strip()})
+        for word, labels in re.findall(r"\b(without|by|on|ignoring)\s*\(([^()]*)\)", expr)
+    ]
+
+
+def _assert_replica_free(what: str, expr: str) -> None:
+    """Each aggregation drops every replica label, and no grouping or matching keeps one."""
+    for word, labels in _groupings(expr):
+        if word == "without":
+            assert set(REPLICA_LABELS) <= labels, f"{what}: without ({', '.join(labels)})"
+        elif word != "ignoring":
+            assert not set(REPLICA_LABELS) & labels, f"{what}: {word} ({', '.join(labels)})"
+
+
+def test_asset_alerts_do_not_name_the_replica() -> None:
+    """An asset's alert keeps its identity when another replica takes the asset over.
+
+    Its expression aggregates the replica labels away (the promtool tests'
+    expected labels, which are exact, hold no ``instance``), and no annotation
+    names or queries one replica. The alerts about one server keep theirs.
+    """
+    for rule in alerts(load_rules()):
+        name = rule["alert"]
+        texts = " ".join(rule["annotations"].values())
+        if name in SERVER_WIDE:
+            assert "$labels.instance" in texts, name
+            continue
+        assert "instance" not in texts, f"{name}: an annotation names the replica"
+        _assert_replica_free(name, rule["expr"])
+        raw = metric_names(rule["expr"]) - recorded_names()
+        assert not raw or "without (" in rule["expr"], f"{name}: {raw} per replica"
+    for path in promtool_tests():
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        for case in data["tests"]:
+            for check in case.get("alert_rule_test", []):
+                if check["alertname"] in SERVER_WIDE:
+                    continue
+                for exp in check.get("exp_alerts") or []:
+                    assert not set(REPLICA_LABELS) & set(exp["exp_labels"]), (path, case["name"])
+
+
+def test_alertmanager_inhibitions_match_on_labels_the_alerts_carry() -> None:
+    """An inhibition's ``equal`` labels exist on its alerts: no ``instance`` on asset alerts.
+
+    Alertmanager treats a label absent from both alerts as equal but one absent
+    from one only as different, so ``equal: [instance]`` between a server alert
+    and an asset alert (which has none since issue #14 item 5) never inhibits.
+    """
+    example = yaml.safe_load(ALERTMANAGER_EXAMPLE.read_text(encoding="utf-8"))
+    names = {rule["alert"] for rule in alerts(load_rules())}
+    assert example["inhibit_rules"]
+    for inhibit in example["inhibit_rules"]:
+        sides = [
+            set(re.findall(r"\w+", m.split("=", 1)[1])) & names
+            for key in ("source_matchers", "target_matchers")
+            for m in inhibit[key]
+            if m.startswith("alertname")
+        ]
+        assert all(sides), inhibit
+        alerts_named = set().union(*sides)
+        if alerts_named - SERVER_WIDE:
+            assert not set(REPLICA_LABELS) & set(inhibit["equal"]), inhibit
+
+
+def test_recording_rules_aggregate_the_replica_labels_away() -> None:
+    for group in load_rules()["groups"]:
+        for rule in group["rules"]:
+            if "record" in rule:
+                assert "without (" in rule["expr"], rule["record"]
+                _assert_replica_free(rule["record"], rule["expr"])
 
 
 def test_only_the_gear_fault_pages() -> None:

@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.signal
 
 from gearwatch.plugins import Phase
 from gearwatch.plugins.optimal_filter import (
@@ -9,6 +10,7 @@ from gearwatch.plugins.optimal_filter import (
     companion_form,
     exact_residuals,
 )
+from gearwatch.plugins.optimal_filter.detector import row_variance
 from gearwatch.plugins.testing import synthetic_revolutions
 
 
@@ -95,3 +97,35 @@ def test_restored_state_of_another_order_is_refused() -> None:
     state = _learned(order=2).save_state()
     with pytest.raises(StateError, match="order"):
         OptimalFilterDetector(order=3).restore_state(state)
+
+
+@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("relative", [False, True])
+def test_the_scores_are_numpys_variance_of_the_filtered_residual_bit_for_bit(
+    seed: int, relative: bool
+) -> None:
+    # σ_r² is computed in place (`row_variance`); the old path was the residual's .var(axis=1)
+    rng = np.random.default_rng(seed)
+    detector = _learned(relative=relative)
+    model, design = detector.model_, detector._filter
+    assert model is not None and design is not None
+    block = synthetic_revolutions(int(rng.integers(1, 40)), seed=seed + 10)
+    zi = design.zi.copy()
+    fast = detector.score(block)
+    centred = block - model.mean
+    residual, _ = scipy.signal.lfilter(design.b, design.a, centred.ravel(), zi=zi)
+    variance = residual.reshape(block.shape).var(axis=1)
+    np.testing.assert_array_equal(fast.extras["residual_variance"], variance)
+    if relative:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            expected = variance / centred.var(axis=1)
+        np.testing.assert_array_equal(fast.score, expected)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_row_variance_is_numpys_var_and_takes_the_rows_it_is_given(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    rows = rng.standard_normal((int(rng.integers(1, 20)), int(rng.integers(1, 3000))))
+    rows *= 10.0 ** rng.integers(-20, 20)
+    expected = rows.var(axis=1)
+    np.testing.assert_array_equal(row_variance(rows.copy()), expected)

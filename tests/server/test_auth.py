@@ -69,7 +69,7 @@ def _config(tmp_path: Path, pki: Pki, tokens: dict[str, Path], *, mutual: bool) 
     path = tmp_path / "server.yaml"
     path.write_text(
         f"""\
-grpc: {{listen: "127.0.0.1:0", max_workers: 8}}
+grpc: {{listen: "127.0.0.1:0"}}
 metrics: {{listen: "127.0.0.1:0"}}
 state: {{path: state.sqlite}}
 default_pipeline: {{learn_revolutions: 5, detectors: [kurtosis]}}

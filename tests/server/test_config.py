@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import pytest
@@ -31,8 +32,8 @@ def test_example_file_loads() -> None:
     config = load_server_config(EXAMPLE)
     assert config.source == EXAMPLE
     assert config.grpc.listen == DEFAULT_GRPC_LISTEN
-    assert config.grpc.max_workers == 64
-    assert config.grpc.max_streams is None
+    assert config.grpc.max_workers is None  # deprecated: not in the example any more
+    assert config.grpc.max_streams is None  # one per asset the server may hold
     assert config.grpc.max_message_bytes == 16 * 1024 * 1024
     assert config.grpc.hello_timeout_seconds == 10.0
     assert config.metrics.listen == DEFAULT_METRICS_LISTEN
@@ -96,6 +97,19 @@ def test_overrides_win(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert config.state.path == tmp_path.parent / "cli.sqlite"  # relative to the cwd
 
 
+def test_max_workers_is_deprecated_read_and_ignored(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = _write(tmp_path, "grpc: {max_workers: 8}\n")  # a configuration from the field
+    with caplog.at_level(logging.WARNING, logger="gearwatch.server.config"):
+        config = load_server_config(path)
+    assert config.grpc.max_streams is None  # not derived from the threads any more
+    warned = [r.getMessage() for r in caplog.records if "max_workers" in r.getMessage()]
+    assert len(warned) == 1, caplog.records
+    assert f"{path}: grpc.max_workers is deprecated and ignored" in warned[0]
+    assert "grpc.max_streams" in warned[0] and "admission.max_assets, 2000" in warned[0]
+
+
 def test_none_overrides_are_ignored(tmp_path: Path) -> None:
     path = _write(tmp_path, "metrics: {listen: '0.0.0.0:9200'}\n")
     config = load_server_config(path, {"grpc_listen": None, "metrics_listen": None, "state": None})
@@ -141,9 +155,14 @@ def test_asset_pipelines_inherit_from_the_default_pipeline(tmp_path: Path) -> No
         ("grpc: {listen: '[nope]:50051'}\n", "grpc.listen", "IPv6"),
         ("grpc: {listen: 'bad host:1'}\n", "grpc.listen", "host name"),
         ("grpc: {listen: 50051}\n", "grpc.listen", "HOST:PORT string"),
-        ("grpc: {max_workers: 4}\n", "grpc.max_workers", "integer from 5"),
-        ("grpc: {max_workers: 10, max_streams: 7}\n", "grpc.max_streams", "from 1 to 6"),
-        ("grpc: {max_streams: 0}\n", "grpc.max_streams", "from 1 to 60"),
+        ("grpc: {max_workers: 0}\n", "grpc.max_workers", "integer from 1"),
+        ("grpc: {max_streams: 0}\n", "grpc.max_streams", "from 1 to 2000"),
+        ("grpc: {max_streams: 2001}\n", "grpc.max_streams", "at most admission.max_assets"),
+        (
+            "admission: {max_assets: 10}\ngrpc: {max_streams: 11}\n",
+            "grpc.max_streams",
+            "from 1 to 10",
+        ),
         ("grpc: {max_workers: many}\n", "grpc.max_workers", "integer"),
         ("grpc: {max_workers: true}\n", "grpc.max_workers", "integer"),
         ("grpc: {max_message_bytes: 10}\n", "grpc.max_message_bytes", "integer from 1024"),

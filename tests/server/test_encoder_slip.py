@@ -10,7 +10,7 @@ import pytest
 
 from gearwatch.agent.simulator import GearboxModel, GearboxSimulator
 from gearwatch.plugins.detector import StateError
-from gearwatch.server.sensor_faults.encoder_slip import EncoderSlipTracker, lags
+from gearwatch.server.sensor_faults.encoder_slip import EncoderSlipTracker, _encode_complex, lags
 from gearwatch.server.sensor_faults.slip_reference import EPOCH
 
 SPR = 1200
@@ -153,10 +153,11 @@ def test_lags_finds_whole_and_fractional_shifts() -> None:
     np.testing.assert_allclose(found, [-2, 0, 1, 3], atol=1e-6)
 
 
-def as_version_1(state: dict[str, Any]) -> dict[str, Any]:
-    """``state`` laid out as version 1 saved it: no lag history, no adaptive reference."""
+def as_version_1(state: dict[str, Any], slips: EncoderSlipTracker) -> dict[str, Any]:
+    """``state`` laid out as version 1 saved it: no lag history, no reference, the filter stored."""
     old = {key: value for key, value in state.items() if key not in ("history", "reference")}
     old["version"] = 1
+    old["matched"] = json.loads(json.dumps(_encode_complex(slips._matched)))
     return old
 
 
@@ -165,15 +166,16 @@ def test_a_version_1_state_keeps_its_filter_until_an_epoch_seeds_the_reference(
 ) -> None:
     encoder, slips = learned
     assert flagged(slips, encoder.revolutions(10, missed=2 * SPR)) == [3]
-    state = as_version_1(json.loads(json.dumps(slips.save_state(), allow_nan=False)))
+    state = as_version_1(json.loads(json.dumps(slips.save_state(), allow_nan=False)), slips)
     twin = tracker()
     twin.restore_state(state)
     restored = twin.save_state()
-    assert restored["version"] == 2 and restored["offset"] == 1 and restored["history"] == [0, 0]
+    assert restored["version"] == 3 and restored["offset"] == 1 and restored["history"] == [0, 0]
     assert restored["matched"] == state["matched"] and restored["reference"]["template"] is None
     assert flagged(twin, encoder.revolutions(EPOCH)) == []  # one epoch on the version-1 filter
     seeded = twin.save_state()
-    assert seeded["reference"]["template"] is not None and seeded["matched"] != state["matched"]
+    # seeded: the filter is the reference's again, and left out of the state
+    assert seeded["reference"]["template"] is not None and seeded["matched"] is None
     assert flagged(twin, encoder.revolutions(30, missed=12 * SPR + 3)) == [13]
     assert twin.offset == 2
 
@@ -181,7 +183,7 @@ def test_a_version_1_state_keeps_its_filter_until_an_epoch_seeds_the_reference(
 @pytest.mark.parametrize(
     ("change", "message"),
     [
-        ({"version": 3}, "version 3"),
+        ({"version": 4}, "version 4"),
         ({"history": [0.0]}, "lag history"),
         ({"history": [0.0, float("nan")]}, "lag history"),
         ({"reference": None}, "filter and reference"),
@@ -195,3 +197,36 @@ def test_a_state_that_does_not_fit_is_refused(
     state = {**slips.save_state(), **change}
     with pytest.raises(StateError, match=message):
         tracker().restore_state(state)
+
+
+def test_the_filter_is_left_out_once_the_reference_holds_it_and_restored_bit_for_bit(
+    learned: tuple[Encoder, EncoderSlipTracker],
+) -> None:
+    """A commit does not carry the 601-line filter the reference recomputes (version 3)."""
+    encoder, slips = learned
+    for cut in (EPOCH, 5, 11):  # saved at an epoch's end and in the middle of ones
+        flagged(slips, encoder.revolutions(cut))
+        state = json.loads(json.dumps(slips.save_state(), allow_nan=False))
+        assert state["version"] == 3 and state["matched"] is None
+        twin = tracker()
+        twin.restore_state(state)
+        assert twin._matched is not None and slips._matched is not None
+        assert twin._matched.tobytes() == slips._matched.tobytes()
+        rows = encoder.revolutions(40, missed=17 * SPR + 5)
+        assert flagged(twin, rows, block=7) == flagged(slips, rows, block=7) == [18]
+        assert twin.save_state() == slips.save_state()
+
+
+def test_a_version_2_state_with_its_filter_restores_unchanged(
+    learned: tuple[Encoder, EncoderSlipTracker],
+) -> None:
+    encoder, slips = learned
+    flagged(slips, encoder.revolutions(9))
+    state = json.loads(json.dumps(slips.save_state(), allow_nan=False))
+    assert slips._matched is not None
+    version_2 = {**state, "version": 2, "matched": _encode_complex(slips._matched)}
+    twin = tracker()
+    twin.restore_state(version_2)
+    rows = encoder.revolutions(30, missed=12 * SPR + 3)
+    assert flagged(twin, rows) == flagged(slips, rows) == [13]
+    assert twin.save_state() == slips.save_state()

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -193,6 +195,52 @@ def test_plain_rounds_arrays_and_refuses_what_json_cannot_hold() -> None:
         plain({"x": object()})
 
 
+_PARTS = {
+    "gearwatch.server.evidence_json": (
+        "SIGNIFICANT_DIGITS",
+        "decode_records",
+        "encode_record",
+        "plain",
+    ),
+    "gearwatch.server.evidence_records": (
+        "FLEET_BYTES",
+        "MAX_BYTES",
+        "MAX_RECORDS",
+        "MAX_RECORD_BYTES",
+    ),
+    "gearwatch.server.evidence_trend": (
+        "FIRST_TREND_POINTS",
+        "FLEET_TREND_BYTES",
+        "MAX_TREND_EXTRAS",
+        "MIN_TREND_POINTS",
+        "TREND_EVERY",
+        "TREND_POINTS",
+    ),
+}
+"""Each part of the store, and the names `gearwatch.server.evidence` keeps exporting for it."""
+
+
+@pytest.mark.parametrize("part", sorted(_PARTS))
+def test_each_part_of_the_store_imports_alone_and_keeps_its_old_names(part: str) -> None:
+    """A fresh interpreter imports the part first (no cycle with the store); the names are one.
+
+    The offline collector, the status page, ``gearwatch inspect`` and the
+    benchmarks import these names from `gearwatch.server.evidence`.
+    """
+    code = (
+        f"import {part} as part\n"
+        "import gearwatch.server.evidence as evidence\n"
+        f"names = {_PARTS[part]!r}\n"
+        "assert all(getattr(evidence, n) is getattr(part, n) for n in names)\n"
+        "assert set(names) <= set(evidence.__all__) and set(names) <= set(part.__all__)\n"
+        "print('ok')\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert (done.returncode, done.stdout.strip()) == (0, "ok"), done.stderr
+
+
 # -- the TSA detectors' evidence ------------------------------------------------------------
 
 
@@ -224,9 +272,18 @@ def test_the_evidence_tsa_is_the_averagers(make: Any) -> None:
     assert evidence["kind"] == "tsa" and evidence["revolutions_averaged"] == detector.window
     assert len(evidence["orders"]) == 601 and evidence["decimation"] == 1
     encode_record(plain(evidence))  # JSON as it stands
+    # Evidence is memory-only: the TSA it shows is not committed with every batch, so a
+    # restored detector has none until its next computation point, and then the same one.
     restored = make()
     restored.restore_state(json.loads(json.dumps(detector.save_state())))
-    np.testing.assert_array_equal(restored.evidence()["tsa"], expected)
+    assert restored.evidence() is None
+    more = _revolutions(120, 7.0)[100:]
+    detector.score(more)
+    restored.score(more)
+    averager.update(data[last_point:100])
+    following = averager.update(more[: last_point + detector.hop - 100])[-1]
+    np.testing.assert_array_equal(restored.evidence()["tsa"], following)
+    np.testing.assert_array_equal(restored.evidence()["tsa"], detector.evidence()["tsa"])
 
 
 def test_gear_health_evidence_says_which_indicator_moved() -> None:

@@ -17,7 +17,7 @@ from gearwatch.agent import transport
 from gearwatch.server import grpc_service
 from gearwatch.server.admin_service import AssetStatusData, DetectorStatusData
 from gearwatch.server.frames import ASSET_METADATA_KEY, PROTOCOL_VERSION, Rejection, ValidFrame
-from gearwatch.server.grpc_service import build_grpc_server, shutdown
+from gearwatch.server.grpc_service import AioServer, build_grpc_server, shutdown
 from gearwatch.server.health import ServedHealth
 from gearwatch.v1 import ingest_pb2, ingest_pb2_grpc
 
@@ -91,8 +91,8 @@ class FakeAdmin:
 class Served:
     sink: FakeSink
     admin: FakeAdmin
-    server: grpc.Server
-    health: object
+    server: AioServer
+    health: ServedHealth
     port: int
 
     @property
@@ -103,7 +103,7 @@ class Served:
 @pytest.fixture
 def served() -> Iterator[Served]:
     sink, admin = FakeSink(committed={"gb1": 41}, refuse=frozenset({"refused"})), FakeAdmin()
-    server, health, port = build_grpc_server(sink, admin, "127.0.0.1:0", max_workers=8)
+    server, health, port = build_grpc_server(sink, admin, "127.0.0.1:0")
     server.start()
     try:
         yield Served(sink, admin, server, health, port)
@@ -324,9 +324,7 @@ def test_connected_gauge_goes_back_down_when_the_stream_ends(
 
 def test_stream_beyond_the_limit_is_resource_exhausted_and_health_still_answers() -> None:
     sink = FakeSink()
-    server, _, port = build_grpc_server(
-        sink, FakeAdmin(), "127.0.0.1:0", max_workers=6, max_streams=1
-    )
+    server, _, port = build_grpc_server(sink, FakeAdmin(), "127.0.0.1:0", max_streams=1)
     server.start()
     first = RawStream(f"127.0.0.1:{port}")
     first.hello("gb1")
@@ -357,7 +355,7 @@ def check_health(target: str, service: str = "") -> int:
 
 def test_health_serving_then_not_serving_on_shutdown() -> None:
     sink = FakeSink()
-    server, health, port = build_grpc_server(sink, FakeAdmin(), "127.0.0.1:0", max_workers=8)
+    server, health, port = build_grpc_server(sink, FakeAdmin(), "127.0.0.1:0")
     server.start()
     target = f"127.0.0.1:{port}"
     channel = grpc.insecure_channel(target)
@@ -442,7 +440,6 @@ def test_health_answers_only_for_served_names_and_keeps_no_other(served: Served)
         watch = stub.Watch(health_pb2.HealthCheckRequest(service=""), timeout=TIMEOUT)
         assert next(watch).status == health_pb2.HealthCheckResponse.SERVING
         watch.cancel()
-    assert len(served.health._send_response_callbacks) <= 3  # type: ignore[attr-defined]
     assert isinstance(served.health, ServedHealth)
     assert served.health.watched <= {"", "gearwatch.v1.Ingest", "gearwatch.v1.Admin"}
 
@@ -452,7 +449,7 @@ def test_a_stream_without_its_hello_is_ended_and_gives_its_slot_back(
 ) -> None:
     sink = FakeSink()
     server, _, port = build_grpc_server(
-        sink, FakeAdmin(), "127.0.0.1:0", max_workers=6, max_streams=1, hello_timeout=0.3
+        sink, FakeAdmin(), "127.0.0.1:0", max_streams=1, hello_timeout=0.3
     )
     server.start()
     silent = RawStream(f"127.0.0.1:{port}")

@@ -78,7 +78,7 @@ class Served:
 
 def serve(**options: Any) -> Served:
     sink = Sink()
-    server, _, port = build_grpc_server(sink, Admin(), "127.0.0.1:0", max_workers=8, **options)
+    server, _, port = build_grpc_server(sink, Admin(), "127.0.0.1:0", **options)
     server.start()
     return Served(sink, server, port)
 

@@ -395,3 +395,41 @@ def test_records_from_several_threads_while_scraping(
     for index in range(threads_count):
         assert flagged[(f"gearbox-{index}", "kurtosis")] == blocks
     assert _values(metrics, "gearwatch_assets") == {(): threads_count}
+
+
+def test_a_burst_of_batches_renders_once_per_interval_and_a_scrape_shows_the_last(
+    monkeypatch: pytest.MonkeyPatch, pipeline: AssetPipeline
+) -> None:
+    """A saturated stream renders its lines at most once per interval; no value is lost.
+
+    Rendering on every batch was the board's largest cost (≈ 150 µs a batch);
+    the scrape must still show the very last batch's values, equal to those
+    of a board whose clock lets it render every batch.
+    """
+    from gearwatch.server import metrics_board
+
+    renders: dict[int, int] = {}
+    original = metrics_board.ResultsBoard._render
+
+    def counted(self: metrics_board.ResultsBoard, asset: str) -> None:
+        renders[id(self)] = renders.get(id(self), 0) + 1
+        original(self, asset)
+
+    monkeypatch.setattr(metrics_board.ResultsBoard, "_render", counted)
+    batches, step = 40, 0.01  # 100 batches a second: 0.4 s of them
+    slow, fast = [0.0], [0.0]
+    monkeypatch.setattr(metrics_board.time, "monotonic", lambda: fast[0])
+    reference = ServerMetrics(CollectorRegistry(), version="1.2.3")
+    monkeypatch.setattr(metrics_board.time, "monotonic", lambda: slow[0])
+    throttled = ServerMetrics(CollectorRegistry(), version="1.2.3")
+    for i in range(batches):
+        scored = pipeline.process(np.random.default_rng(i).standard_normal((4, 256)))
+        for m in (throttled, reference):
+            m.board.record("gearbox-01", scored, pipeline.slots, pipeline.revolutions, 1e9 + i)
+        slow[0] += step
+        fast[0] += 1.0  # one batch a second: rendered every time
+    assert renders[id(reference.board)] == batches
+    by_stream = renders[id(throttled.board)]
+    assert by_stream <= 1 + batches * step / metrics_board.RENDER_INTERVAL_SECONDS
+    assert _scrape(throttled) == _scrape(reference)  # the scrape rendered what was stale
+    assert _values(throttled, "gearwatch_revolutions_total")[("gearbox-01",)] == 4.0 * batches

@@ -82,10 +82,10 @@ def test_faulty_revolutions_are_not_learned_on(healthy: np.ndarray) -> None:
     assert checked.revolutions == 80 and reference.revolutions == len(good)
     # the learning results are labelled with the revolutions actually learned on
     learning = next(
-        s for s in scored if s.detector == "kurtosis" and s.results.phase is Phase.LEARNING
+        s for s in scored if s.detector == "optimal_filter" and s.results.phase is Phase.LEARNING
     )
     assert learning.index is not None and learning.index.tolist() == good[:LEARN].tolist()
-    assert rows_of(scored, "kurtosis") == good.tolist()
+    assert rows_of(scored, "optimal_filter") == good.tolist()
     assert checked.last_faults is not None and checked.last_faults.counts()["flat_line"] == 1
 
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from dataclasses import replace
 from typing import Any
 
@@ -21,6 +23,7 @@ from gearwatch.server.state import (
     identify_pipeline,
     mismatches,
 )
+from gearwatch.server.state_summary import StateSummary
 
 HOST = PluginHost(autoload=False)
 LEARN = 10
@@ -98,6 +101,90 @@ def test_reading_is_strict_and_names_the_asset(change: Any, expected: str) -> No
 def test_not_json_is_refused() -> None:
     with pytest.raises(StateRecordError, match="asset 'gb': stored state is not JSON"):
         AssetState.from_json("gb", "{")
+
+
+_ROW_FAULTS = [
+    lambda d: d.update(version=3),
+    lambda d: d.update(asset="other"),
+    lambda d: d.update(extra=1),
+    lambda d: d.pop("last_timestamp"),
+    lambda d: d.update(learn_revolutions=0),
+    lambda d: d.update(revolutions=True),
+    lambda d: d.update(samples_per_rev=0),
+    lambda d: d.update(last_timestamp="noon"),
+    lambda d: d.update(slots={}),
+    lambda d: d["slots"].append(7),
+    lambda d: d["slots"][0].update(name=""),
+    lambda d: d["slots"][0].update(plugin=None),
+    lambda d: d["slots"][0].update(plugin_version=2),
+    lambda d: d["slots"][0].update(fingerprint="A" * 64),
+    lambda d: d["slots"][0].update(phase="sleeping"),
+    lambda d: d["slots"][0].update(learned=-1),
+    lambda d: d["slots"][0].pop("latest"),
+    lambda d: d["slots"][0].update(phase="learning"),
+    lambda d: d["slots"][0]["latest"].update(cdd=True),
+    lambda d: d["slots"][0]["latest"].update(score=float("inf")),
+    lambda d: d["slots"][0]["latest"].update(threshold="high"),
+    lambda d: d["slots"][0]["latest"].pop("residual_variance"),
+]
+"""Faults in the fields a row's summary reads: a start must refuse each as a restore does."""
+
+
+@pytest.mark.parametrize("fault", range(len(_ROW_FAULTS)))
+def test_a_summary_refuses_a_row_as_the_whole_record_does(fault: int) -> None:
+    text = _mutate(_record(_pipeline(), LEARN + 1).to_json(), _ROW_FAULTS[fault])
+    with pytest.raises(StateRecordError) as whole:
+        AssetState.from_json("gb", text)
+    with pytest.raises(StateRecordError) as summary:
+        StateSummary.from_row_text("gb", text)
+    assert str(summary.value) == str(whole.value)
+    assert str(summary.value).startswith("asset 'gb'")
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        lambda d: d["slots"][0].update(params=None),
+        lambda d: d["slots"][0].update(state=[1]),
+        lambda d: d.update(sensor_faults="none"),
+    ],
+)
+def test_a_summary_leaves_the_bulk_to_the_restore(change: Any) -> None:
+    """Parameters, detector state and sensor faults may be parts: a summary does not read them."""
+    record = _record(_pipeline(), LEARN + 1)
+    text = _mutate(record.to_json(), change)
+    assert StateSummary.from_row_text("gb", text) == StateSummary.of(record)
+    with pytest.raises(StateRecordError, match="asset 'gb'"):
+        AssetState.from_json("gb", text)
+
+
+@pytest.mark.parametrize("revolutions", [LEARN // 2, LEARN + 1, 3 * LEARN])
+def test_a_summary_of_a_row_is_that_of_its_record(revolutions: int) -> None:
+    record = _record(_pipeline(), revolutions)
+    summary = StateSummary.from_row_text("gb", record.to_json())
+    assert summary == StateSummary.of(record)
+    assert summary.latest() == record.latest()
+
+
+def test_the_summaries_import_alone_and_keep_their_old_names() -> None:
+    """A fresh interpreter imports the summaries first (no import cycle with the record).
+
+    The store modules import the summaries from `gearwatch.server.state`;
+    those names must be the summary module's own classes.
+    """
+    code = (
+        "import gearwatch.server.state_summary as summary\n"
+        "import gearwatch.server.state as state\n"
+        "names = ('StateSummary', 'RecordSummary', 'SlotSummary', 'LatestResult',\n"
+        "         'StateRecordError', 'STATE_VERSION')\n"
+        "assert all(getattr(state, n) is getattr(summary, n) for n in names)\n"
+        "assert set(names) <= set(state.__all__)\n"
+        "print('ok')\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert (done.returncode, done.stdout.strip()) == (0, "ok"), done.stderr
 
 
 def _fingerprint(**params: Any) -> str:

@@ -27,6 +27,7 @@ pytestmark = pytest.mark.integration
 # in batches of 10, each acknowledged before the next: the same frames and the
 # same batches whichever code runs it.
 FEED = """
+import json
 import sys
 import grpc
 import numpy as np
@@ -38,9 +39,17 @@ from gearwatch.server.plugin_host import PluginHost
 from gearwatch.v1 import ingest_pb2, ingest_pb2_grpc
 state, seed, first, last = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
 rows = GearboxSimulator(GearboxModel(spall_onset_day=None), seed=seed).revolutions(last, 1.0)
-config = load_server_config(
-    None, {"grpc_listen": "127.0.0.1:0", "metrics_listen": "127.0.0.1:0", "state": state}
-)
+# the four detectors the old server ran by default, named, so both run the same pipeline
+detectors = [{"plugin": p} for p in ("optimal_filter", "kurtosis", "cepstrum", "gear_health")]
+path = state + ".yaml"
+with open(path, "w") as out:
+    out.write(json.dumps({
+        "grpc": {"listen": "127.0.0.1:0"},
+        "metrics": {"listen": "127.0.0.1:0"},
+        "state": {"path": state},
+        "default_pipeline": {"detectors": detectors},
+    }))
+config = load_server_config(path, {})
 def messages():
     yield ingest_pb2.AgentMessage(hello=ingest_pb2.Hello(assets=["gb"], protocol_version=1))
     for start in range(first, last, 10):
@@ -76,9 +85,12 @@ def _today(*args: str) -> None:
 
 # The sensor-fault trackers' state has its own version, changed by other work
 # since that commit (and migrated by its own code and tests); it and the digest
-# over the whole record are left out of the comparison, everything else of the
-# record is compared as written.
+# over the whole record are left out of the comparison, and so is the gear
+# detectors' evidence TSA (``block.tsa``, ``block.tsa_revolutions``), which the
+# old server committed and today's does not (evidence is memory-only:
+# docs/diagnostics.md). Everything else of the record is compared as written.
 _OWN_VERSIONED = "sensor_faults"
+_EVIDENCE_TSA = ("tsa", "tsa_revolutions")
 
 
 def _rows(path: Path) -> dict[str, list[tuple[object, ...]]]:
@@ -93,7 +105,9 @@ def _rows(path: Path) -> dict[str, list[tuple[object, ...]]]:
                 for asset, last, state, revolutions in states
             ],
             "asset_part": [
-                row for row in parts.fetchall() if not row[1].startswith(f"/{_OWN_VERSIONED}/")
+                row
+                for row in parts.fetchall()
+                if not row[1].startswith(f"/{_OWN_VERSIONED}/") and not _is_evidence_tsa(row[1])
             ],
         }
 
@@ -103,7 +117,27 @@ def _without(state: str | None) -> object:
         return None
     record = json.loads(state)
     record.pop(_OWN_VERSIONED, None)
+    _drop_evidence_tsa(record)
     return record
+
+
+def _is_evidence_tsa(path: str) -> bool:
+    """Whether a part's path is the evidence TSA or a piece of it (``…/block/tsa/data``)."""
+    return any(f"/block/{key}/" in path or path.endswith(f"/block/{key}") for key in _EVIDENCE_TSA)
+
+
+def _drop_evidence_tsa(value: object) -> None:
+    """Remove the evidence TSA from every TSA stream's block state in ``value``."""
+    if isinstance(value, dict):
+        block = value.get("block")
+        if isinstance(block, dict) and "averager" in block:
+            for key in _EVIDENCE_TSA:
+                block.pop(key, None)
+        for item in value.values():
+            _drop_evidence_tsa(item)
+    elif isinstance(value, list):
+        for item in value:
+            _drop_evidence_tsa(item)
 
 
 @pytest.fixture(scope="module")

@@ -46,13 +46,21 @@ WAIT = 20.0
 
 
 class Observer:
-    """Records, per server thread (one per stream), each Welcome and the first frame applied."""
+    """Records each Welcome and each frame applied, per asset.
+
+    An asset has one stream at a time (the admission's rule), and a new one
+    is admitted only once the last batch of the old one is over, so per
+    asset the events are each stream's Welcome followed by its batches.
+    Batches run on any thread of the server's batch pool, so the asset, not
+    the thread, tells the streams apart.
+    """
 
     def __init__(self) -> None:
-        self.events: list[tuple[int, str, str, int | None]] = []
+        self.events: list[tuple[str, str, int | None]] = []
         self.epoch = 0  # cuts so far
-        self._opened: dict[int, int] = {}  # server thread -> epoch its stream opened in
+        self._opened: dict[str, int] = {}  # asset -> epoch its current stream opened in
         self.applied_since: dict[str, int] = dict.fromkeys(ASSETS, 0)
+        self._lock = threading.Lock()
 
     def cut(self) -> None:
         """From now on only streams opened after this cut count as resumed."""
@@ -64,15 +72,17 @@ class Observer:
 
         def observed_open(ingest: Ingest, assets: Sequence[str]) -> dict[str, int | None]:
             positions = open_assets(ingest, assets)
-            self._opened[threading.get_ident()] = self.epoch
-            for asset in assets:
-                self.events.append((threading.get_ident(), "welcome", asset, positions[asset]))
+            with self._lock:
+                for asset in assets:
+                    self._opened[asset] = self.epoch
+                    self.events.append(("welcome", asset, positions[asset]))
             return positions
 
         def observed_apply(ingest: Ingest, asset: str, frames: Sequence[ValidFrame]) -> int:
-            self.events.append((threading.get_ident(), "apply", asset, frames[0].sequence))
+            with self._lock:
+                self.events.append(("apply", asset, frames[0].sequence))
             position = apply(ingest, asset, frames)
-            if self._opened.get(threading.get_ident()) == self.epoch:
+            if self._opened.get(asset) == self.epoch:
                 self.applied_since[asset] += 1
             return position
 
@@ -82,11 +92,11 @@ class Observer:
     def resumptions(self) -> list[tuple[int | None, int]]:
         """(committed in the Welcome, first frame applied after it) for every stream."""
         pairs, welcomed = [], {}
-        for thread, kind, asset, value in self.events:
+        for kind, asset, value in self.events:
             if kind == "welcome":
-                welcomed[(thread, asset)] = value
-            elif (thread, asset) in welcomed:
-                pairs.append((welcomed.pop((thread, asset)), value))
+                welcomed[asset] = value
+            elif asset in welcomed:
+                pairs.append((welcomed.pop(asset), value))
         assert all(first is not None for _, first in pairs)
         return [(c, int(f)) for c, f in pairs if f is not None]
 

@@ -39,13 +39,12 @@ tests:
           - exp_labels:
               severity: warning
               job: gearwatch
-              instance: 127.0.0.1:9109
               site: lyon
               plant: press-line-2
               asset: gearbox-01
             exp_annotations:
               summary: "No revolutions from gearbox-01"
-              description: "The server at 127.0.0.1:9109 has received no revolution from asset gearbox-01 for more than 5 minutes (the last one 6m 30s ago): the agent is stopped, cannot reach the server, or the machine is not turning. Its gear is not monitored."
+              description: "No gearwatch server has received a revolution from asset gearbox-01 for more than 5 minutes (the last one 6m 30s ago): the agent is stopped, cannot reach the server, or the machine is not turning. Its gear is not monitored."
               runbook: docs/deployment.md#gearwatchagentsilent
       - eval_time: 20m30s
         alertname: GearwatchAgentSilent
@@ -75,9 +74,8 @@ tests:
           - exp_labels:
               severity: warning
               job: gearwatch
-              instance: 127.0.0.1:9109
               asset: gearbox-03
             exp_annotations:
               summary: "No revolutions from gearbox-03"
-              description: "The server at 127.0.0.1:9109 has received no revolution from asset gearbox-03 for more than 5 minutes (none since the server started): the agent is stopped, cannot reach the server, or the machine is not turning. Its gear is not monitored."
+              description: "No gearwatch server has received a revolution from asset gearbox-03 for more than 5 minutes (none since the server started): the agent is stopped, cannot reach the server, or the machine is not turning. Its gear is not monitored."
               runbook: docs/deployment.md#gearwatchagentsilent

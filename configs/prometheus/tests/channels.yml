@@ -51,12 +51,12 @@ tests:
       - expr: asset_detector:gearwatch_cdd:max_over_channels
         eval_time: 5m
         exp_samples:
-          - labels: 'asset_detector:gearwatch_cdd:max_over_channels{job="gearwatch",instance="127.0.0.1:9109",plant="test-rig",asset="rig",detector="gear_health"}'
+          - labels: 'asset_detector:gearwatch_cdd:max_over_channels{job="gearwatch",plant="test-rig",asset="rig",detector="gear_health"}'
             value: 0
       - expr: asset_detector:gearwatch_cdd:max_over_channels
         eval_time: 12m
         exp_samples:
-          - labels: 'asset_detector:gearwatch_cdd:max_over_channels{job="gearwatch",instance="127.0.0.1:9109",plant="test-rig",asset="rig",detector="gear_health"}'
+          - labels: 'asset_detector:gearwatch_cdd:max_over_channels{job="gearwatch",plant="test-rig",asset="rig",detector="gear_health"}'
             value: 1
     alert_rule_test:
       - eval_time: 18m
@@ -68,7 +68,6 @@ tests:
           - exp_labels:
               severity: page
               job: gearwatch
-              instance: 127.0.0.1:9109
               plant: test-rig
               asset: rig
               channel: nde
@@ -103,9 +102,8 @@ tests:
           - exp_labels:
               severity: warning
               job: gearwatch
-              instance: 127.0.0.1:9109
               asset: rig
             exp_annotations:
               summary: "No revolutions from rig"
-              description: "The server at 127.0.0.1:9109 has received no revolution from asset rig for more than 5 minutes (none since the server started): the agent is stopped, cannot reach the server, or the machine is not turning. Its gear is not monitored."
+              description: "No gearwatch server has received a revolution from asset rig for more than 5 minutes (none since the server started): the agent is stopped, cannot reach the server, or the machine is not turning. Its gear is not monitored."
               runbook: docs/deployment.md#gearwatchagentsilent

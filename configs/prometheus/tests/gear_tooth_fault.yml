@@ -53,7 +53,6 @@ tests:
           - exp_labels:
               severity: page
               job: gearwatch
-              instance: 127.0.0.1:9109
               site: lyon
               plant: press-line-2
               asset: gearbox-01
@@ -123,7 +122,6 @@ tests:
           - exp_labels:
               severity: page
               job: gearwatch
-              instance: 127.0.0.1:9109
               asset: gearbox-01
               detector: optimal_filter
             exp_annotations:
@@ -165,7 +163,6 @@ tests:
           - exp_labels:
               severity: page
               job: gearwatch
-              instance: 127.0.0.1:9109
               asset: gearbox-01
               detector: optimal_filter
             exp_annotations:
@@ -179,7 +176,6 @@ tests:
           - exp_labels:
               severity: page
               job: gearwatch
-              instance: 127.0.0.1:9109
               asset: gearbox-01
               detector: optimal_filter
             exp_annotations:
@@ -241,7 +237,6 @@ tests:
           - exp_labels:
               severity: page
               job: gearwatch
-              instance: 127.0.0.1:9109
               asset: gearbox-02
               detector: gear_health
             exp_annotations:
@@ -251,7 +246,6 @@ tests:
           - exp_labels:
               severity: page
               job: gearwatch
-              instance: 127.0.0.1:9109
               asset: gearbox-02
               detector: optimal_filter
             exp_annotations:
@@ -264,7 +258,6 @@ tests:
           - exp_labels:
               severity: page
               job: gearwatch
-              instance: 127.0.0.1:9109
               asset: gearbox-01
               detector: gear_health
             exp_annotations:
@@ -274,7 +267,6 @@ tests:
           - exp_labels:
               severity: page
               job: gearwatch
-              instance: 127.0.0.1:9109
               asset: gearbox-02
               detector: gear_health
             exp_annotations:
@@ -284,7 +276,6 @@ tests:
           - exp_labels:
               severity: page
               job: gearwatch
-              instance: 127.0.0.1:9109
               asset: gearbox-02
               detector: optimal_filter
             exp_annotations:

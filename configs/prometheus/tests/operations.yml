@@ -27,12 +27,11 @@ tests:
           - exp_labels:
               severity: warning
               job: gearwatch
-              instance: 127.0.0.1:9109
               asset: gearbox-01
               reason: wrong_length
             exp_annotations:
               summary: "Frames from gearbox-01 rejected: wrong_length"
-              description: "The server at 127.0.0.1:9109 rejects frames from asset gearbox-01 with reason wrong_length (0.267 frames/s over 5 minutes, for more than 10 minutes). Rejected revolutions are not monitored."
+              description: "gearwatch rejects frames from asset gearbox-01 with reason wrong_length (0.267 frames/s over 5 minutes, for more than 10 minutes). Rejected revolutions are not monitored."
               runbook: docs/deployment.md#gearwatchframesrejected
 
   - name: an asset whose learning does not progress fires; slow and finished learners do not
@@ -58,7 +57,6 @@ tests:
           - exp_labels:
               severity: warning
               job: gearwatch
-              instance: 127.0.0.1:9109
               asset: gearbox-01
               detector: optimal_filter
             exp_annotations:
@@ -87,7 +85,6 @@ tests:
           - exp_labels:
               severity: warning
               job: gearwatch
-              instance: 127.0.0.1:9109
               asset: gearbox-01
               detector: cepstrum
             exp_annotations:
@@ -147,10 +144,9 @@ tests:
           - exp_labels:
               severity: warning
               job: gearwatch
-              instance: 127.0.0.1:9109
               asset: gearbox-01
               kind: clipping
             exp_annotations:
               summary: "Sensor fault on gearbox-01: clipping"
-              description: "The server at 127.0.0.1:9109 keeps revolutions of asset gearbox-01 from its detectors for clipping (0.0667 revolutions/s over 5 minutes, for more than 10 minutes). Check the sensor, its cable and amplifier range (clipping, flat_line) or the encoder (missed_pulse)."
+              description: "gearwatch keeps revolutions of asset gearbox-01 from its detectors for clipping (0.0667 revolutions/s over 5 minutes, for more than 10 minutes). Check the sensor, its cable and amplifier range (clipping, flat_line) or the encoder (missed_pulse)."
               runbook: docs/deployment.md#gearwatchsensorfault

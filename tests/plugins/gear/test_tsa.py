@@ -329,3 +329,37 @@ def test_a_bad_block_state_is_refused() -> None:
         BlockAverager.from_state({**state, "sum": [1.0, 2.0]})
     with pytest.raises(ValueError, match="'seen'"):
         BlockAverager.from_state({**state, "seen": -1})
+
+
+def _one_at_a_time(window: int, step: int, rows: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The reference block averager: each wanted revolution added alone onto the sum."""
+    total = np.zeros(rows.shape[1])
+    out = []
+    for count, row in enumerate(rows, start=1):
+        if (window - count) % step < window:
+            np.add(total, row, out=total)
+        if count >= window and (count - window) % step == 0:
+            out.append(total * (1.0 / window))
+            total = np.zeros(rows.shape[1])
+    return np.array(out).reshape(-1, rows.shape[1])
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_blocks_add_their_revolutions_one_at_a_time_bit_for_bit(seed: int) -> None:
+    # the runs of a block are summed in one call: still in the order of the reference, with
+    # the wide magnitudes where any other order rounds differently, and all-(-0.0) samples
+    rng = np.random.default_rng(seed)
+    window = int(rng.integers(1, 9))
+    step = window + int(rng.integers(0, 5))
+    p = int(rng.integers(1, 40))
+    rows = rng.standard_normal((90, p)) * 10.0 ** rng.integers(-12, 12, (90, 1))
+    rows[:, 0] = -0.0
+    expected = _one_at_a_time(window, step, rows)
+    averager, got, start = BlockAverager(window=window, step=step, samples_per_rev=p), [], 0
+    while start < len(rows):
+        size = int(rng.integers(1, 2 * step + 2))
+        got.append(averager.update(rows[start : start + size])[0])
+        start += size
+    tsa = np.concatenate(got)
+    assert tsa.shape == expected.shape
+    np.testing.assert_array_equal(tsa.view(np.int64), expected.view(np.int64))

@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 from gearwatch.agent.simulator import GearboxModel, GearboxSimulator
 from gearwatch.plugins.detector import StateError
 from gearwatch.plugins.gear import SynchronousAverager
-from gearwatch.plugins.gear.tsa import computation_points
+from gearwatch.plugins.gear.tsa import computation_points, pack_array
 from gearwatch.plugins.gear_detectors import INDICATORS, GearHealthDetector, IndicatorStream
 from gearwatch.plugins.gear_detectors.indicators import Fm4Detector
 
@@ -205,23 +205,40 @@ def test_a_state_from_before_blocks_restores_and_hands_over_at_the_next_update()
     assert restored.state_dict() == through.state_dict()
 
 
-def test_a_state_in_blocks_holds_the_tsa_and_at_most_a_partial_sum() -> None:
+def test_a_state_in_blocks_holds_at_most_a_partial_sum() -> None:
+    # 1,200 samples: at a point the state holds no array at all (it held the evidence TSA,
+    # 12.8 kB, before); mid-window the partial sum alone, as float64 (a sum of float32
+    # revolutions is not float32)
     stream = IndicatorStream(["fm4"], window=16, hop=16, teeth=None)
     stream.update(_rows(40, p=1200), hop=1)
     stream.update(_rows(24, p=1200))  # 64: a point, the partial sum is empty
     text = json.dumps(stream.state_dict())
-    assert len(text) < 14_000 and stream.state_dict()["block"]["averager"]["sum"] is None
+    assert len(text) < 400 and stream.state_dict()["block"] == {
+        "averager": {"window": 16, "step": 16, "samples_per_rev": 1200, "seen": 64, "sum": None}
+    }
     stream.update(_rows(5, p=1200))  # mid-window
-    assert len(json.dumps(stream.state_dict())) < 27_000
+    assert stream.state_dict()["block"]["averager"]["sum"]["dtype"] == "<f8"
+    assert len(json.dumps(stream.state_dict())) < 13_400
+
+
+def _legacy(stream: IndicatorStream) -> dict[str, Any]:
+    """``stream``'s state as saved before the evidence TSA was left out of it (through JSON)."""
+    state = json.loads(json.dumps(stream.state_dict()))
+    evidence = stream.evidence()
+    assert state["block"] is not None and evidence is not None
+    state["block"]["tsa"] = pack_array(np.asarray(evidence["tsa"]))
+    state["block"]["tsa_revolutions"] = evidence["revolutions_averaged"]
+    return state
 
 
 @pytest.mark.parametrize(
     ("change", "message"),
     [
         (lambda s: s["block"].update(tsa_revolutions=0), "tsa_revolutions"),
+        (lambda s: s["block"].pop("tsa_revolutions"), "tsa_revolutions"),
         (lambda s: s["block"].update(tsa=[1.0, 2.0]), "evidence TSA"),
         (lambda s: s["block"]["averager"].update(window=3), "window 3, configured 4"),
-        (lambda s: s["block"].pop("tsa"), "incomplete"),
+        (lambda s: s["block"].pop("averager"), "incomplete"),
         (lambda s: s["block"]["averager"].update(step=2), "incomplete"),
     ],
 )
@@ -230,7 +247,7 @@ def test_a_bad_state_in_blocks_is_refused(
 ) -> None:
     stream = _stream(hop=4)
     stream.update(_rows(10))
-    state = json.loads(json.dumps(stream.state_dict()))
+    state = _legacy(stream)
     change(state)
     with pytest.raises(StateError, match=message):
         _stream(hop=4).restore(state)
@@ -265,6 +282,35 @@ def test_until_its_first_point_the_evidence_is_the_tsa_it_was_handed_over_with()
     evidence = young.evidence()
     assert evidence is not None and evidence["revolutions_averaged"] == 2
     assert _stream(hop=8).evidence() is None
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_restored_stream_in_blocks_has_evidence_again_from_its_next_point(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    rows = _rows(60, seed=seed)
+    cut = int(rng.integers(25, 50))  # in blocks (learning ends at 20), anywhere in a window
+    stream = _stream(hop=6)
+    _run(stream, rows[:cut], learn=20)
+    restored = _stream(hop=6)
+    restored.restore(json.loads(json.dumps(stream.state_dict())))
+    assert stream.evidence() is not None and restored.evidence() is None
+    points = np.flatnonzero(computation_points(cut + 1, 60 - cut, window=4, step=6))
+    upto = cut + int(points[0])  # rows before the next point: still none
+    for s in (stream, restored):
+        s.update(rows[cut:upto])
+    assert restored.evidence() is None
+    for s in (stream, restored):
+        s.update(rows[upto:])
+    assert _evidence_equal(restored, stream)
+
+
+def test_a_state_saved_with_the_evidence_tsa_restores_it() -> None:
+    stream = _stream(hop=6)
+    _run(stream, _rows(37), learn=20)
+    restored = _stream(hop=6)
+    restored.restore(_legacy(stream))
+    assert _evidence_equal(restored, stream)
+    assert restored.state_dict() == stream.state_dict()  # and saves it no more
 
 
 # -- detectors: the same decisions ---------------------------------------------------------
