@@ -5,9 +5,15 @@ default): a running server holds each asset's state in memory, so a re-learn
 must go through it. With the server stopped, ``--state PATH`` works on the
 state file directly: ``relearn --state`` takes the file's lock, so it is
 refused while a server holds it (use ``--server``), while ``status --state``
-only reads and works either way. ``relearn --state`` is also the remedy when
-the server refuses to start because a detector's parameters changed or an
-asset's stored record fails its checksum. ``status`` prints the same fields either way, per asset:
+only reads and works either way. ``--state postgresql://…`` names the
+database that server replicas share (docs/scale-out.md): ``status`` reads the
+whole fleet's table, and ``relearn`` forgets the asset there while the
+replicas run (no lock: the forget bumps the asset's ownership epoch, so the
+replica streaming it has its next commit refused and ends the stream, and the
+agent reconnects to a replica that loads the forgotten state).
+``relearn --state`` is also the remedy when the server refuses to start
+because a detector's parameters changed or an asset's stored record fails
+its checksum. ``status`` prints the same fields either way, per asset:
 the last committed sequence number, the revolutions applied over the asset's
 life, and each detector's phase, learning progress, S_d and C_dd
 (``--json`` for scripts; `gearwatch.cli.status_view`).
@@ -31,9 +37,12 @@ rather than wait on stdin.
 
 *Audit and undo.* The server records every relearn, import, undo and
 numbering reset (who, when, S_d before and after: ``status --history
-ASSET``; a ``--state`` relearn is recorded in the same file, as the local
-user). A relearn or import keeps the learned baseline it replaced:
-``relearn --undo ASSET`` restores it, once, while it is kept.
+ASSET``; a ``--state`` relearn is recorded as the local user, in the audit
+file beside an SQLite state file, or for a database in ``--audit FILE``,
+by default ``gearwatch-audit.sqlite`` in the current directory: each replica
+and each operator's machine keeps its own trail of what it did). A relearn
+or import keeps the learned baseline it replaced: ``relearn --undo ASSET``
+restores it, once, while it is kept.
 
 ``reset-numbering ASSET`` forgets the asset's committed position (after its
 agent's numbering restarted, or reached the top of the range): the next
@@ -43,8 +52,6 @@ frame of any number is accepted; the baseline is kept.
 from __future__ import annotations
 
 import argparse
-import getpass
-import socket
 import sys
 from pathlib import Path
 from typing import Any
@@ -53,19 +60,13 @@ import grpc
 
 from gearwatch.agent.credentials import add_security_arguments, open_channel, security_from_args
 from gearwatch.cli import status_view
+from gearwatch.cli.admin_confirm import confirm, no_asset, refuse_without_terminal
+from gearwatch.cli.admin_local import history_stopped, relearn_stopped, stored_status
 from gearwatch.common.config_file import ConfigError
-from gearwatch.server.audit import (
-    RECORDS_PER_ASSET,
-    Action,
-    AuditError,
-    AuditStore,
-    Outcome,
-    audit_path_for,
-    resolve_history,
-)
+from gearwatch.server.audit import AuditError
 from gearwatch.server.baseline import Baseline, BaselineError, decode_baseline
-from gearwatch.server.frames import split_channel_key
-from gearwatch.server.store import SqliteStateStore, StoreError, StoreLockedError
+from gearwatch.server.config import DEFAULT_AUDIT_FILE
+from gearwatch.server.store import StoreError
 from gearwatch.v1 import ingest_pb2, ingest_pb2_grpc
 
 __all__ = ["register"]
@@ -143,7 +144,16 @@ def _target(p: argparse.ArgumentParser) -> None:
         "--server", default="127.0.0.1:50051", metavar="HOST:PORT", help=_SERVER_HELP
     )
     group.add_argument(
-        "--state", type=Path, metavar="PATH", help="the state file of a stopped server"
+        "--state",
+        metavar="PATH|URL",
+        help="the state file of a stopped server, or the postgresql:// database replicas share",
+    )
+    p.add_argument(
+        "--audit",
+        type=Path,
+        metavar="FILE",
+        help=f"with --state: the audit trail file (default: beside an SQLite file; "
+        f"{DEFAULT_AUDIT_FILE} in the current directory for a database)",
     )
     add_security_arguments(p)
 
@@ -171,74 +181,9 @@ def _rpc_error(what: str, address: str, exc: grpc.RpcError) -> int:
     return 1
 
 
-def _refuse_without_terminal(command: str, args: argparse.Namespace) -> int | None:
-    """Exit 2 unless ``--yes`` or stdin is a terminal (a script must never hang on a prompt)."""
-    if args.yes or sys.stdin.isatty():
-        return None
-    state = getattr(args, "state", None)
-    where = f"--state {state}" if state is not None else f"--server {args.server}"
-    print(
-        f"gearwatch {command}: refusing to change asset {args.asset!r} without confirmation: "
-        f"stdin is not a terminal. Check `gearwatch status {where}` and pass --yes to confirm",
-        file=sys.stderr,
-    )
-    return 2
-
-
-def _summary(row: status_view.AssetRow) -> tuple[list[str], list[str]]:
-    """Lines showing each detector, and the detectors that flag the asset now (C_dd = 1)."""
-    if row.detectors is None:
-        return ["  (no baseline: it learns anew already)"], []
-    lines, flagging = [], []
-    for d in row.detectors:
-        if d.phase == "learning":
-            progress = "?" if d.learning_progress is None else f"{100 * d.learning_progress:.0f} %"
-            lines.append(f"  {d.name:<20} learning ({progress})")
-            continue
-        cdd = "?" if d.cdd is None else str(d.cdd)
-        s_d = "?" if d.threshold is None else f"{d.threshold:.4g}"
-        lines.append(f"  {d.name:<20} {d.phase:<10} S_d={s_d:<10} C_dd={cdd}")
-        if d.cdd == 1:
-            flagging.append(d.name)
-    return lines, flagging
-
-
-def _confirm(what: str, row: status_view.AssetRow, consequence: str) -> bool:
-    """Show the asset's detectors and ask; a flagged asset must be confirmed by typing its id."""
-    lines, flagging = _summary(row)
-    err = sys.stderr
-    print(f"{what} asset {row.asset!r}. Now:", file=err)
-    for line in lines:
-        print(line, file=err)
-    print(consequence, file=err)
-    if flagging:
-        bar = "!" * 72
-        print(
-            f"{bar}\n!! {row.asset} IS FLAGGED NOW (C_dd = 1 from {', '.join(flagging)}).\n"
-            "!! A relearn on a faulty gearbox learns the fault as its baseline and it is\n"
-            "!! not flagged again. Relearn only after the repair.\n"
-            f"{bar}",
-            file=err,
-        )
-        prompt = f"Type the asset id ({row.asset}) to go ahead anyway: "
-    else:
-        prompt = "Go ahead? [y/N] "
-    print(prompt, end="", file=err, flush=True)
-    answer = sys.stdin.readline().strip()
-    accepted = answer == row.asset if flagging else answer.lower() in ("y", "yes")
-    if not accepted:
-        print("Nothing changed.", file=err)
-    return accepted
-
-
 def _server_row(stub: ingest_pb2_grpc.AdminStub, asset: str) -> status_view.AssetRow | None:
     reply = stub.Status(ingest_pb2.StatusRequest(), timeout=_DEADLINE)
     return next((r for r in status_view.from_reply(reply) if r.asset == asset), None)
-
-
-def _no_asset(command: str, where: str, asset: str) -> int:
-    print(f"gearwatch {command}: {where}: no asset {asset!r}", file=sys.stderr)
-    return 1
 
 
 def _confirmed_on_server(
@@ -249,8 +194,8 @@ def _confirmed_on_server(
         return None
     row = _server_row(stub, args.asset)
     if row is None:
-        return _no_asset(command, args.server, args.asset)
-    return None if _confirm(what, row, then) else 1
+        return no_asset(command, args.server, args.asset)
+    return None if confirm(what, row, then) else 1
 
 
 _RELEARN_THEN = (
@@ -261,13 +206,13 @@ _RELEARN_THEN = (
 
 def _relearn(args: argparse.Namespace) -> int:
     command = "relearn --undo" if args.undo else "relearn"
-    refused = _refuse_without_terminal(command, args)
+    refused = refuse_without_terminal(command, args)
     if refused is not None:
         return refused
     if args.undo:
         return _undo(args)
     if args.state is not None:
-        return _relearn_stopped(args)
+        return relearn_stopped(args)
     channel, stub = _stub(args)
     with channel:
         try:
@@ -279,58 +224,6 @@ def _relearn(args: argparse.Namespace) -> int:
         except grpc.RpcError as exc:
             return _rpc_error("relearn", args.server, exc)
     print(f"{args.asset}: re-learning from the next revolution")
-    return 0
-
-
-def _local_identity() -> str:
-    return f"{getpass.getuser()}@{socket.gethostname()} (gearwatch relearn --state)"
-
-
-def _forget_every_channel(store: SqliteStateStore, asset: str) -> bool:
-    """Forget the state of every channel of ``asset``; whether it had any.
-
-    The other channels' rows (``ASSET#CHANNEL``) go first and the asset's own
-    row, which carries its position, last, as the server's relearn does.
-    """
-    channels = [k for k in store.assets() if k != asset and split_channel_key(k)[0] == asset]
-    for key in channels:
-        store.forget_state(key)
-    return store.forget_state(asset) or bool(channels)
-
-
-def _relearn_stopped(args: argparse.Namespace) -> int:
-    """Forget the asset in the state file under its lock, recorded in the audit file beside it."""
-    try:
-        with SqliteStateStore(args.state, exclusive=True) as store:
-            then = "With --state no baseline is kept: this cannot be undone."
-            try:
-                rows = status_view.from_records(store.load_all().values())
-            except StoreError as exc:  # a damaged record: the relearn is its remedy
-                rows = [status_view.AssetRow(args.asset, None, 0, None)]
-                then = f"Its stored state cannot be read ({exc}).\n{then}"
-            row = next((r for r in rows if r.asset == args.asset), None)
-            if row is None:
-                return _no_asset("relearn", str(args.state), args.asset)
-            if not args.yes and not _confirm("Relearn forgets", row, then):
-                return 1
-            with AuditStore(audit_path_for(args.state)) as audit:
-                record = audit.begin(
-                    args.asset, Action.RELEARN, _local_identity(), status_view.snapshots(row)
-                )
-                forgotten = _forget_every_channel(store, args.asset)
-                audit.finish(record, Outcome.DONE, "state file of a stopped server")
-            if not forgotten:
-                return _no_asset("relearn", str(args.state), args.asset)
-    except StoreError as exc:
-        print(f"gearwatch relearn: error: {exc}", file=sys.stderr)
-        if isinstance(exc, StoreLockedError):
-            print(
-                f"gearwatch relearn: with the server running: gearwatch relearn {args.asset} "
-                "--server HOST:PORT",
-                file=sys.stderr,
-            )
-        return 2
-    print(f"{args.asset}: baseline forgotten; it learns anew when the server starts")
     return 0
 
 
@@ -363,7 +256,7 @@ def _undo(args: argparse.Namespace) -> int:
 
 
 def _reset_numbering(args: argparse.Namespace) -> int:
-    refused = _refuse_without_terminal("reset-numbering", args)
+    refused = refuse_without_terminal("reset-numbering", args)
     if refused is not None:
         return refused
     channel, stub = _stub(args)
@@ -372,14 +265,14 @@ def _reset_numbering(args: argparse.Namespace) -> int:
             if not args.yes:
                 row = _server_row(stub, args.asset)
                 if row is None:
-                    return _no_asset("reset-numbering", args.server, args.asset)
+                    return no_asset("reset-numbering", args.server, args.asset)
                 position = "-" if row.committed_sequence is None else row.committed_sequence
                 then = (
                     f"A numbering reset forgets its committed sequence ({position}); the "
                     "baseline is kept.\nThe agent's next frame of any number is accepted: "
                     "frames resent under old numbers would be applied again."
                 )
-                if not _confirm("A numbering reset changes", row, then):
+                if not confirm("A numbering reset changes", row, then):
                     return 1
             reply = stub.ResetNumbering(
                 ingest_pb2.ResetNumberingRequest(asset=args.asset), timeout=_DEADLINE
@@ -453,8 +346,7 @@ def _status(args: argparse.Namespace) -> int:
         return _history(args)
     if args.state is not None:
         try:
-            with SqliteStateStore(args.state) as store:
-                rows = status_view.from_records(store.load_all().values())
+            rows = stored_status(args)
         except StoreError as exc:
             print(f"gearwatch status: error: {exc}", file=sys.stderr)
             return 2
@@ -470,24 +362,11 @@ def _status(args: argparse.Namespace) -> int:
     return 0
 
 
-def _history_stopped(state: Path, asset: str) -> tuple[list[status_view.HistoryRow], int]:
-    """The trail from the audit file beside a stopped server's state file."""
-    with SqliteStateStore(state) as store:
-        records = store.load_all().values()
-        row = next((r for r in status_view.from_records(records) if r.asset == asset), None)
-    path = audit_path_for(state)
-    if not path.exists():
-        return [], RECORDS_PER_ASSET
-    with AuditStore(path, readonly=True) as audit:
-        entries = resolve_history(audit.records(asset), status_view.snapshots(row))
-    return status_view.history_from_entries(entries), RECORDS_PER_ASSET
-
-
 def _history(args: argparse.Namespace) -> int:
     """``status --history ASSET``: the asset's audit trail, from the server or the audit file."""
     if args.state is not None:
         try:
-            rows, kept = _history_stopped(args.state, args.history)
+            rows, kept = history_stopped(args, args.history)
         except (StoreError, AuditError) as exc:
             print(f"gearwatch status --history: error: {exc}", file=sys.stderr)
             return 2

@@ -1,9 +1,11 @@
 """``gearwatch server`` / ``gearwatch-server``: run the server until SIGTERM.
 
 Configuration comes from ``--config YAML`` (see configs/server.example.yaml);
-the flags override it for scripting. A bad configuration or an unusable state
-file stops the server before it listens, with a message naming the file and
-the problem (exit status 2).
+the flags override it for scripting. ``--state`` takes an SQLite file's path
+or a ``postgresql://`` URL (a database the replicas behind a balancer share,
+docs/scale-out.md). A bad configuration or an unusable state store stops the
+server before it listens, with a message naming the file (or the database,
+never its password) and the problem (exit status 2).
 """
 
 from __future__ import annotations
@@ -30,7 +32,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, metavar="YAML", help="server configuration file")
     p.add_argument("--grpc-listen", metavar="HOST:PORT", help="agent-facing gRPC address")
     p.add_argument("--metrics-listen", metavar="HOST:PORT", help="Prometheus endpoint address")
-    p.add_argument("--state", type=Path, metavar="PATH", help="state file (SQLite)")
+    p.add_argument(
+        "--state",
+        metavar="PATH|URL",
+        help="state store: an SQLite file, or a postgresql:// database shared by replicas "
+        "(overrides state.path/state.url of the file)",
+    )
     p.add_argument(
         "--grace",
         type=float,

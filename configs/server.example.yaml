@@ -3,7 +3,7 @@
 # Every key is optional; the values shown are the defaults unless marked
 # "example". Unknown keys are errors, so a typo cannot be silently ignored.
 # Command-line flags win over this file:
-#   --grpc-listen HOST:PORT   --metrics-listen HOST:PORT   --state PATH
+#   --grpc-listen HOST:PORT   --metrics-listen HOST:PORT   --state PATH|URL
 #
 # Addresses are HOST:PORT; write IPv6 hosts in brackets ("[::1]:50051",
 # "[::]:50051" for every interface). Port 0 lets the system pick a free port.
@@ -78,6 +78,8 @@ state:
   # is gearwatch-state.sqlite in the current directory, and a relative
   # --state is relative to the current directory.
   path: gearwatch-state.sqlite
+  # url: postgresql://gearwatch@db.plant.example/gearwatch   # instead of path: a database replicas share (docs/scale-out.md)
+  # audit_path: /var/lib/gearwatch/audit.sqlite  # with url: this replica's own audit trail (default ./gearwatch-audit.sqlite)
 
 # What to do with an asset not listed under `assets`:
 #   accept  - serve it with `default_pipeline`

@@ -6,6 +6,13 @@ detector, not end every stream later), then the store (a damaged state file
 must stop the server before it accepts a frame), then the metrics endpoint, the ingest
 that restores every asset's baseline, and last the gRPC port. Stop order is
 the reverse, after health turns NOT_SERVING and open batches are committed.
+
+The store is what ``state`` names (`gearwatch.server.store_select`): an SQLite
+file this server holds alone, or a PostgreSQL database that replicas share.
+On a shared database nothing is restored at start: each asset is acquired
+and loaded when its stream opens and let go when it ends
+(`gearwatch.server.ingest.Ingest.release`, told by the admission's signals),
+and the audit trail is this replica's own file (`StateConfig.audit_file`).
 """
 
 from __future__ import annotations
@@ -19,7 +26,7 @@ from types import FrameType
 
 from prometheus_client import CollectorRegistry
 
-from gearwatch.server.audit import AuditStore, audit_path_for
+from gearwatch.server.audit import AuditStore
 from gearwatch.server.audited_admin import AuditedAdmin, peer_identity, principal_identity
 from gearwatch.server.auth import AuthInterceptor
 from gearwatch.server.config import ConfigError, ServerConfig, UnknownAssets, split_host_port
@@ -33,8 +40,14 @@ from gearwatch.server.pipeline import AssetPipeline
 from gearwatch.server.pipeline_config import DEFAULT_PIPELINE, PipelineConfig
 from gearwatch.server.plugin_host import PluginError, PluginHost
 from gearwatch.server.status_page import SAMPLE_SECONDS, StatusPage
-from gearwatch.server.store import SqliteStateStore
-from gearwatch.server.stream_admission import ForgettingSignals
+from gearwatch.server.store_api import StateStore
+from gearwatch.server.store_select import open_store
+from gearwatch.server.stream_admission import (
+    AdmissionSignals,
+    ForgettingSignals,
+    StreamAdmission,
+    StreamRefusal,
+)
 from gearwatch.server.tls import grpc_server_credentials, https_context
 
 __all__ = ["ServerApp", "check_pipelines", "serve_until_signalled"]
@@ -76,6 +89,44 @@ def check_pipelines(config: ServerConfig, host: PluginHost) -> None:
                 raise ConfigError(
                     f"{source}: {where}: detector {spec.name!r} (plugin {spec.plugin!r}): {exc}"
                 ) from exc
+
+
+class _Releasing:
+    """Admission signals that also let the ingest drop an asset whose stream ended.
+
+    On a shared store an asset is held only while a stream of it is open
+    here (`Ingest.release`); the admission reports the end as the asset's
+    disconnection, after the stream's last batch.
+    """
+
+    def __init__(self, signals: AdmissionSignals, ingest: Ingest) -> None:
+        self._signals = signals
+        self._ingest = ingest
+        self._admission: StreamAdmission | None = None
+
+    def bind_admission(self, admission: StreamAdmission) -> None:
+        """The admission whose count of existing assets a shared store's release gives back."""
+        self._admission = admission
+
+    def stream_refused(self, reason: StreamRefusal, count: int = 1) -> None:
+        """Count ``count`` refusals for ``reason``."""
+        self._signals.stream_refused(reason, count)
+
+    def asset_connected(self, asset: str, connected: bool) -> None:
+        """Report the connection; at a disconnection, release the asset at the ingest."""
+        self._signals.asset_connected(asset, connected)
+        if not connected:
+            self._ingest.release(asset)
+            if self._ingest.shared and self._admission is not None:
+                self._admission.forget(asset)  # held here no more: not counted against the cap
+
+    def asset_reserved(self, asset: str) -> None:
+        """Keep ``asset`` out of sight until it commits something."""
+        self._signals.asset_reserved(asset)
+
+    def asset_released(self, asset: str) -> None:
+        """Forget a reserved asset that committed nothing."""
+        self._signals.asset_released(asset)
 
 
 class ServerApp:
@@ -124,7 +175,7 @@ class ServerApp:
         self._grpc: AioServer | None = None
         self._health: ServedHealth | None = None
         self._http: MetricsHttpServer | None = None
-        self._store: SqliteStateStore | None = None
+        self._store: StateStore | None = None
         self._audit: AuditStore | None = None
         self._status_seconds = status_sample_seconds
         self.status_page: StatusPage | None = None
@@ -133,10 +184,12 @@ class ServerApp:
         """Open the store, restore the assets, and start serving; returns ``self``."""
         host = self._host or PluginHost()
         check_pipelines(self.config, host)
-        self._store = SqliteStateStore(self.config.state.path, exclusive=True)
+        state = self.config.state
+        self._store = open_store(state.spec, exclusive=True)
         try:
-            # The operator actions' trail, under the state file's lock (gearwatch.server.audit).
-            self._audit = AuditStore(audit_path_for(self.config.state.path))
+            # The operator actions' trail: beside an SQLite file, under its lock; this
+            # replica's own file for a shared database (`StateConfig.audit_file`).
+            self._audit = AuditStore(state.audit_file)
             metrics = ServerMetrics(self._registry)
             https = self.config.metrics.tls
             self.status_page = StatusPage(
@@ -174,7 +227,9 @@ class ServerApp:
                     interceptors=() if auth is None else (AuthInterceptor(auth),),
                     hello_timeout=grpc_config.hello_timeout_seconds,
                     admission=self.config.admission,
-                    signals=ForgettingSignals(metrics, self.ingest.forget_uncommitted),
+                    signals=_Releasing(
+                        ForgettingSignals(metrics, self.ingest.forget_uncommitted), self.ingest
+                    ),
                     max_channels=self.config.asset_budget.max_channels,
                 )
             except OSError as exc:  # gRPC's text says neither the port's use nor why
@@ -185,10 +240,12 @@ class ServerApp:
             raise
         self._started = True
         log.info(
-            "gearwatch server: gRPC on port %d, metrics on port %d, state %s",
+            "gearwatch server: gRPC on port %d, metrics on port %d, state %s%s, audit trail %s",
             self.grpc_port,
             self.metrics_port,
-            self.config.state.path,
+            state.where,
+            " (shared: assets acquired per stream)" if state.shared else "",
+            state.audit_file,
         )
         return self
 
@@ -236,7 +293,7 @@ def serve_until_signalled(app: ServerApp, *, grace: float = 10.0) -> None:
             f"gearwatch server: gRPC {app.config.grpc.listen} (port {app.grpc_port}), "
             f"metrics {scheme}://{metrics_host}:{app.metrics_port}/metrics "
             f"(status page at /), "
-            f"state {app.config.state.path}",
+            f"state {app.config.state.where}",
             flush=True,
         )
         stop.wait()

@@ -8,7 +8,11 @@ goes in it.
 *The file.* Its own SQLite file beside the state file (`audit_path_for`:
 ``state.sqlite`` → ``state.sqlite.audit``), so it never touches the state
 store's schema; the server opens it after taking the state file's lock, which
-therefore guards both. ``PRAGMA application_id`` is ``GWAU`` and
+therefore guards both. A server on a shared PostgreSQL database has no state
+file: its trail is a file of its own (``state.audit_path``, by default
+``gearwatch-audit.sqlite`` in its working directory;
+`gearwatch.server.config.StateConfig.audit_file`), one per replica, never
+shared. ``PRAGMA application_id`` is ``GWAU`` and
 ``PRAGMA user_version`` `AUDIT_VERSION`: another application's file, a newer
 layout or a damaged file raises `AuditError` naming the path and is never
 written to. Every record carries the sha256 of its fields and every kept

@@ -22,6 +22,7 @@ from typing import Any
 from gearwatch.common.config_file import load_yaml
 from gearwatch.common.ids import check_asset_id, split_host_port
 from gearwatch.common.wire import MAX_SAMPLES_PER_REV, MIN_SAMPLES_PER_REV
+from gearwatch.server.audit import audit_path_for
 from gearwatch.server.budget import AssetBudget
 from gearwatch.server.detector_runner import DEFAULT_DEADLINE_SECONDS
 from gearwatch.server.pipeline_config import (
@@ -36,8 +37,10 @@ from gearwatch.server.security_config import (
     parse_grpc_security,
     parse_tls_files,
 )
+from gearwatch.server.store_select import describe_spec, is_database_url, state_spec
 
 __all__ = [
+    "DEFAULT_AUDIT_FILE",
     "DEFAULT_GRPC_LISTEN",
     "DEFAULT_MAX_ASSETS",
     "DEFAULT_MAX_ASSETS_PER_IDENTITY",
@@ -62,6 +65,8 @@ log = logging.getLogger(__name__)
 DEFAULT_GRPC_LISTEN = "127.0.0.1:50051"
 DEFAULT_METRICS_LISTEN = "127.0.0.1:9109"
 DEFAULT_STATE_FILE = "gearwatch-state.sqlite"
+DEFAULT_AUDIT_FILE = "gearwatch-audit.sqlite"
+"""The audit trail's file, in the current directory, of a server on a shared database."""
 
 OVERRIDE_KEYS = frozenset({"grpc_listen", "metrics_listen", "state"})
 """Keys `load_server_config` takes as overrides: the ``argparse`` dests of the CLI flags."""
@@ -155,9 +160,54 @@ class MetricsConfig:
 
 @dataclass(frozen=True)
 class StateConfig:
-    """The state store file, already resolved to an absolute path."""
+    """The state store: an SQLite file (an absolute path) or a PostgreSQL URL (a `str`).
 
-    path: Path
+    ``state.path`` in the file gives an SQLite file, ``state.url`` a shared
+    PostgreSQL database (`gearwatch.server.store_select`); ``--state`` either.
+    A URL stays a `str`: a `Path` would eat one of its slashes.
+
+    Attributes
+    ----------
+    spec : str or Path
+        What `gearwatch.server.store_select.open_store` opens.
+    audit_path : Path or None
+        The audit trail's file (``state.audit_path``); None: beside an SQLite
+        file, `DEFAULT_AUDIT_FILE` in the current directory for a database.
+    """
+
+    spec: str | Path
+    audit_path: Path | None = None
+
+    @property
+    def shared(self) -> bool:
+        """Whether the store is a database replicas share (PostgreSQL)."""
+        return is_database_url(self.spec)
+
+    @property
+    def where(self) -> str:
+        """The store as logs and messages name it (a URL without its password)."""
+        return describe_spec(self.spec)
+
+    @property
+    def path(self) -> Path:
+        """The SQLite file; `ConfigError` for a database URL (it has no file)."""
+        if isinstance(self.spec, str):
+            raise ConfigError("state: a PostgreSQL database has no state file path")
+        return self.spec
+
+    @property
+    def audit_file(self) -> Path:
+        """Where the operator actions' trail is kept.
+
+        Beside an SQLite file, under its lock; for a shared database, a file
+        of this replica's own (``state.audit_path``, else `DEFAULT_AUDIT_FILE`
+        in the current directory): each replica records the actions it serves.
+        """
+        if self.audit_path is not None:
+            return self.audit_path
+        if isinstance(self.spec, str):
+            return Path.cwd() / DEFAULT_AUDIT_FILE
+        return audit_path_for(self.spec)
 
 
 @dataclass(frozen=True)
@@ -354,8 +404,27 @@ def _metrics(data: Any, where: str, base: Path) -> MetricsConfig:
 
 
 def _state(data: Any, where: str, base: Path) -> StateConfig:
-    section = _section(data, where, {"path"})
-    return StateConfig(_path(section.get("path", DEFAULT_STATE_FILE), f"{where}.path", base))
+    """``state``: ``path`` (an SQLite file) or ``url`` (PostgreSQL), never both; ``audit_path``."""
+    section = _section(data, where, {"path", "url", "audit_path"})
+    if "path" in section and "url" in section:
+        raise ConfigError(
+            f"{where}: both path and url given: expected one of them (path: an SQLite file of "
+            "this server, url: a postgresql:// database shared by replicas)"
+        )
+    audit = section.get("audit_path")
+    audit_path = None if audit is None else _path(audit, f"{where}.audit_path", base)
+    if "url" in section:
+        url = section["url"]
+        if not isinstance(url, str) or not is_database_url(url):
+            raise ConfigError(
+                f"{where}.url: expected a postgresql:// (or postgres://) URL, got {url!r} "
+                "(an SQLite file goes under state.path)"
+            )
+        return StateConfig(url, audit_path)
+    path = _path(section.get("path", DEFAULT_STATE_FILE), f"{where}.path", base)
+    if is_database_url(str(section.get("path", ""))):
+        raise ConfigError(f"{where}.path: a database URL goes under state.url, got {path}")
+    return StateConfig(path, audit_path)
 
 
 def _unknown_assets(value: Any, where: str) -> UnknownAssets:
@@ -434,8 +503,13 @@ def _apply_overrides(config: ServerConfig, overrides: Mapping[str, Any]) -> Serv
         listen = _listen(overrides["metrics_listen"], "command line: --metrics-listen")
         config = replace(config, metrics=replace(config.metrics, listen=listen))
     if overrides.get("state") is not None:
-        path = _path(overrides["state"], "command line: --state", Path.cwd())
-        config = replace(config, state=StateConfig(path))
+        value = overrides["state"]
+        spec: str | Path = (
+            str(value)
+            if is_database_url(str(value))
+            else _path(value, "command line: --state", Path.cwd())
+        )
+        config = replace(config, state=replace(config.state, spec=state_spec(spec, Path.cwd())))
     return config
 
 

@@ -22,6 +22,7 @@ __all__ = [
     "AssetNotFoundError",
     "AssetStreamingError",
     "DataLossError",
+    "DatabaseUnavailableError",
     "FailedPreconditionError",
     "FramesRefusedError",
     "LengthConflictError",
@@ -72,6 +73,15 @@ class DataLossError(Exception):
     """Kept data (the audit trail, ``gearwatch.server.audit``) is damaged; the message names it."""
 
 
+class DatabaseUnavailableError(Exception):
+    """A shared state store could not acquire or load an asset at its stream's open.
+
+    The database is down or slow, or a frozen former owner still holds the
+    asset: the agent retries (``UNAVAILABLE``); the details stay in the
+    server's log.
+    """
+
+
 class UnauthenticatedError(Exception):
     """The caller presented no credential the server accepts (``gearwatch.server.auth``)."""
 
@@ -120,11 +130,19 @@ def status_for(exc: BaseException) -> tuple[grpc.StatusCode, str]:
     if isinstance(exc, LengthConflictError):
         return grpc.StatusCode.UNAVAILABLE, str(exc)
     if isinstance(exc, OwnershipLostError):  # a shared store: another replica has the asset
-        return grpc.StatusCode.UNAVAILABLE, "another server took this asset over: reconnect"
+        return grpc.StatusCode.UNAVAILABLE, (
+            f"ownership_lost: asset {exc.asset!r} was taken over by another server or an "
+            "operator; nothing of this batch was stored here: reconnect (the asset's owner "
+            "continues from its last committed state)"
+        )
     if isinstance(exc, StoreFullError):  # the server's own paths stay in its log
         return grpc.StatusCode.UNAVAILABLE, (
             "the server's state store disk is full: nothing of this batch was stored; "
             "retrying (the server's operator must free space)"
+        )
+    if isinstance(exc, DatabaseUnavailableError):
+        return grpc.StatusCode.UNAVAILABLE, (
+            "the shared state store could not hand this asset over now: retrying"
         )
     if isinstance(exc, FailedPreconditionError):
         return grpc.StatusCode.FAILED_PRECONDITION, str(exc)

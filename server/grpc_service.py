@@ -205,6 +205,9 @@ def build_grpc_server(
         existing=[row.asset for row in admin.status()],
         signals=signals,
     )
+    bind = getattr(signals, "bind_admission", None)
+    if callable(bind):  # signals that act on the admission too (a shared store's releases)
+        bind(admitting)
     auth = [i for i in interceptors if isinstance(i, AuthInterceptor)]
     for interceptor in auth:
         interceptor.report_refusals(admitting.refused)

@@ -50,7 +50,7 @@ from prometheus_client.metrics_core import CounterMetricFamily, GaugeMetricFamil
 from prometheus_client.platform_collector import PlatformCollector
 from prometheus_client.process_collector import ProcessCollector
 
-from gearwatch.server.metrics_board import ResultsBoard, ServerValues
+from gearwatch.server.metrics_board import ResultsBoard, ServerValues, add_retired
 from gearwatch.server.metrics_families import AssetFamilies
 from gearwatch.server.metrics_text import family_text
 from gearwatch.server.metrics_values import RESIDUAL_VARIANCE_EXTRA
@@ -140,9 +140,14 @@ class BoardCollector:
         if getattr(self._skip, "on", False):
             return []
         assets, values = self._board._snapshot()
+        retired = self._board.retired()
         families = AssetFamilies()
-        for asset in sorted(assets):
-            families.add_asset(asset, assets[asset])
+        for asset in sorted({*assets, *retired}):
+            entry = assets.get(asset)
+            if entry is not None and (entry.served or asset not in retired):
+                families.add_asset(asset, entry)
+            else:  # no longer served here: its life revolutions only (`ResultsBoard.retire`)
+                add_retired(families, asset, retired[asset])
         return [*families.all(), *self._server_families(values)]
 
     def _server_families(self, values: ServerValues) -> list[Metric]:
@@ -246,7 +251,7 @@ class ServerMetrics:
         self.registry.register(_WithoutCreated(self._latency))
         self._store_errors = Counter(
             "gearwatch_store_errors",
-            "State-store commits that failed, by reason (disk_full, other).",
+            "State-store commits that failed, by reason (disk_full, ownership_lost, other).",
             labelnames=["reason"],
             registry=None,
         )

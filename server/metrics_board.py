@@ -15,7 +15,9 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 
-from gearwatch.server.frames import CHANNEL_SEPARATOR
+from prometheus_client.metrics_core import Metric
+
+from gearwatch.server.frames import CHANNEL_SEPARATOR, split_channel_key
 from gearwatch.server.metrics_families import AssetFamilies, asset_headers
 from gearwatch.server.metrics_text import FamilyLines, compose, family_lines
 from gearwatch.server.metrics_values import (
@@ -31,7 +33,7 @@ from gearwatch.server.metrics_values import (
 from gearwatch.server.pipeline import BinnedSlot, DetectorSlot, Scored
 from gearwatch.server.stream_admission import StreamRefusal
 
-__all__ = ["RENDER_INTERVAL_SECONDS", "ResultsBoard", "ServerValues"]
+__all__ = ["RENDER_INTERVAL_SECONDS", "ResultsBoard", "ServerValues", "add_retired"]
 
 RENDER_INTERVAL_SECONDS = 0.25
 """Least time between two renders of one asset's lines by its stream (`ResultsBoard.record`).
@@ -60,6 +62,19 @@ class ServerValues:
     """Refused streams by reason, every reason present."""
 
 
+def add_retired(families: AssetFamilies, key: str, revolutions: int) -> None:
+    """A retired key's one sample (`ResultsBoard.retire`): its life revolutions."""
+    name, channel = split_channel_key(key)
+    labels = {"asset": name, **({"channel": channel} if channel else {})}
+    families.revolutions.add_sample("gearwatch_revolutions_total", labels, revolutions)
+
+
+def _retired_families(key: str, revolutions: int) -> list[Metric]:
+    families = AssetFamilies()
+    add_retired(families, key, revolutions)
+    return families.all()
+
+
 class ResultsBoard:
     """The latest per-asset results, written by stream threads, read at scrape time.
 
@@ -78,6 +93,9 @@ class ResultsBoard:
         self._refused = dict.fromkeys(StreamRefusal, 0)
         self._lines: dict[str, tuple[int, FamilyLines]] = {}
         """Each asset's exposition lines and the version they were rendered from."""
+        self._retired: dict[str, int] = {}
+        """Keys no longer served here, with the life revolutions they stay exported at."""
+        self._retired_lines: dict[str, FamilyLines] = {}
 
     def ensure_asset(
         self,
@@ -96,6 +114,7 @@ class ResultsBoard:
         (`AssetPipeline.bin_labels`), so its per-bin series exist from the start too.
         """
         with self._lock:
+            self._unretire(asset)
             entry = self._assets.setdefault(asset, AssetValues())
             entry.version += 1
             entry.served = True
@@ -138,6 +157,7 @@ class ResultsBoard:
         progress = [(s.name, s.learning_progress, s.errors) for s in slots]
         bins = [bin_report(s) for s in slots if isinstance(s, BinnedSlot)]
         with self._lock:
+            self._unretire(asset)
             entry = self._assets.setdefault(asset, AssetValues())
             entry.version += 1
             entry.served = True
@@ -230,9 +250,41 @@ class ResultsBoard:
     def remove_asset(self, asset: str) -> None:
         """Take ``asset`` off the board: its series disappear from the next scrape."""
         with self._lock:
+            self._unretire(asset)
             self._assets.pop(asset, None)
             self._lines.pop(asset, None)
             self._rendered_at.pop(asset, None)
+
+    def retire(self, asset: str) -> None:
+        """Take ``asset`` off the board but for its life revolutions, exported flat from now on.
+
+        For a replica that no longer serves the asset (its stream ended, or
+        another replica took it over, on a shared store): nothing of it may
+        look current here (no last-revolution time, no S_d or C_dd, no
+        connection), while ``gearwatch_revolutions_total`` stays at its last
+        value, so the fleet's rules, which sum its increase over replicas,
+        still see an asset that no replica hears as silent (a flat counter
+        adds nothing to the owner's). A hidden asset (reserved, never
+        committed) leaves nothing. `ensure_asset` or `record` bring it back.
+        """
+        with self._lock:
+            entry = self._assets.pop(asset, None)
+            self._lines.pop(asset, None)
+            self._rendered_at.pop(asset, None)
+            if entry is None or entry.hidden or not entry.served:
+                return
+            self._retired[asset] = entry.revolutions
+            self._retired_lines[asset] = family_lines(_retired_families(asset, entry.revolutions))
+
+    def retired(self) -> dict[str, int]:
+        """The retired keys and the revolutions each is exported at (`retire`)."""
+        with self._lock:
+            return dict(self._retired)
+
+    def _unretire(self, asset: str) -> None:
+        """``asset`` is back on the board (called under the lock)."""
+        if self._retired.pop(asset, None) is not None:
+            self._retired_lines.pop(asset, None)
 
     def reserve(self, asset: str) -> None:
         """Keep ``asset`` out of the exposition until it commits a block or gap (`record`, `drop`).
@@ -333,6 +385,11 @@ class ResultsBoard:
         for name in stale:
             self._render(name)
         with self._lock:
-            assets = sorted(self._assets)
-            lines = [self._lines[a][1] for a in assets if a in self._lines]
+            kept = {
+                a: self._lines[a][1]
+                for a, e in self._assets.items()
+                if a in self._lines and (e.served or a not in self._retired)
+            }
+            kept.update((a, lines) for a, lines in self._retired_lines.items() if a not in kept)
+            lines = [kept[a] for a in sorted(kept)]
         return compose(asset_headers(), lines, names), self.server_values()

@@ -14,6 +14,13 @@ asset's lock and position; each has its own pipeline, length and latest
 results. A channel is created on its first valid frame and restored from its
 row with the asset.
 
+*Shared store.* On a database that replicas share (PostgreSQL,
+`ServerConfig.state` ``shared``) nothing is served from a summary or cached
+for the server's life: `take_over` acquires an asset and loads it fresh from
+the store at every stream open, and `drop` forgets it when that stream ends
+or its ownership is lost (`gearwatch.server.ingest`), since another replica
+may commit it meanwhile.
+
 *Start.* Building and restoring an asset's pipelines from its whole record
 costs about 1.4 ms (the record's parts decoded, every detector built and
 restored): 7 s for 5,000 assets. `ServedAssets.open_stored` serves the
@@ -204,6 +211,17 @@ class ServedAssets:
             self._channels_stored = found
         return self._channels_stored
 
+    def _channels_of(self, name: str) -> list[str]:
+        """The channels ``name`` has rows for: read now on a shared store, else as at start.
+
+        On a shared store another replica may have added a channel since
+        this one started, so the rows are listed at every load.
+        """
+        if not self._config.state.shared:
+            return self._stored_channels().get(name, [])
+        keys = (split_channel_key(key) for key in self._store.assets())
+        return [channel for asset, channel in keys if asset == name and channel]
+
     @staticmethod
     def is_channel_key(key: str) -> bool:
         """Whether a store key is a non-default channel's (``ASSET#CHANNEL``), not an asset."""
@@ -259,7 +277,32 @@ class ServedAssets:
             except StateMismatchError as exc:
                 problems.extend(exc.problems)
         if problems:
-            raise StateMismatchError(self._config.state.path, problems)
+            raise StateMismatchError(self._config.state.where, problems)
+
+    def check_stored(self, summaries: Mapping[str, RecordSummary]) -> None:
+        """Refuse a start whose stored baselines misfit the configured detectors; serve none.
+
+        A shared store's start (nothing is served before its stream opens):
+        the same check as `open_stored`, by fingerprint, a row that differs
+        restored once to name its differences, then forgotten.
+        """
+        problems: list[ParameterMismatch] = []
+        for key, record in sorted(summaries.items()):
+            name, channel = split_channel_key(key)
+            config = self._config.pipeline_for(name)
+            if config is None or record.state is None:
+                continue
+            template = self._template(config)
+            stored = [(s.name, s.fingerprint) for s in record.state.slots]
+            configured = [(i.name, i.fingerprint) for i in self.identities(template)]
+            if stored == configured:
+                continue
+            try:
+                self.load(name, self._store.load(key), channel=channel)
+            except StateMismatchError as exc:
+                problems.extend(exc.problems)
+        if problems:
+            raise StateMismatchError(self._config.state.where, problems)
 
     def _wait(self, name: str, config: PipelineConfig, record: RecordSummary | None) -> bool:
         """Make ``name`` wait for its first use, if its summary stands in for a restore."""
@@ -327,6 +370,32 @@ class ServedAssets:
                 del self._assets[name]
         return True
 
+    def take_over(self, name: str) -> ServedAsset | None:
+        """Own ``name`` for a new stream on a shared store: acquire it, then load it fresh.
+
+        Whatever this process held of the asset is dropped first: another
+        replica may have committed since (`StateStore.acquire` waits for a
+        commit of the previous owner under way, so the load after it sees
+        every commit that owner acknowledged). None if ``name`` is not served.
+        Raises `StoreError` if the store cannot acquire or load it.
+        """
+        if self._config.pipeline_for(name) is None:
+            return None
+        self.drop(name)
+        self._store.acquire(name)
+        return self.get(name)
+
+    def drop(self, name: str) -> ServedAsset | None:
+        """Forget ``name`` in memory (loaded or waiting); what was loaded, if anything.
+
+        For a shared store, when the asset's stream ended or its ownership
+        was lost: its next stream, here or on another replica, loads it from
+        the store. The caller takes its series off the metrics board.
+        """
+        with self._lock:
+            self._waiting.pop(name, None)
+            return self._assets.pop(name, None)
+
     def get(self, name: str) -> ServedAsset | None:
         """The served asset ``name``, loading it from the store on first use."""
         with self._lock:
@@ -337,7 +406,7 @@ class ServedAssets:
             if pipeline_config is None:
                 return None
             asset = self.load(name, self._store.load(name))
-            for channel in sorted(self._stored_channels().get(name, ())):
+            for channel in sorted(self._channels_of(name)):
                 key = channel_key(name, channel)
                 unit = self.load(name, self._store.load(key), channel=channel, lock=asset.lock)
                 asset.channels[channel] = unit
@@ -396,7 +465,7 @@ class ServedAssets:
         if state is not None:
             problems = mismatches(state, identities)
             if problems:
-                raise StateMismatchError(self._config.state.path, problems)
+                raise StateMismatchError(self._config.state.where, problems)
             self._warn_on_plugin_versions(state, identities)
             pipeline.restore_state(state.pipeline_state())
             log.info(

@@ -248,6 +248,15 @@ class SqliteStateStore:
             out.setdefault(owner, {})[path] = body
         return out
 
+    def acquire(self, asset: str) -> int:
+        """Own ``asset`` for a new stream: always 0, the file's lock makes this store its owner.
+
+        One server holds an SQLite file (``exclusive``), so no other store
+        can commit the asset; the epoch fence of a shared database
+        (`gearwatch.server.store_postgres`) has nothing to guard here.
+        """
+        return 0
+
     def load(self, asset: str) -> AssetRecord | None:
         """The record of ``asset``, or None if it has none; `StoreError` if it is damaged."""
         rows = self._query(f"SELECT {_SELECT} FROM asset_state WHERE asset = ?", (asset,))

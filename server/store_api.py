@@ -66,6 +66,16 @@ class WriteStats:
 class StateStore(Protocol):
     """What the server needs from a state store; kept small so other databases fit."""
 
+    def acquire(self, asset: str) -> int:
+        """Become the owner of ``asset`` (at every stream open, before loading it); its epoch.
+
+        A shared store (PostgreSQL) bumps the asset's epoch, so the previous
+        owner's later commits are refused (`OwnershipLostError`); a store
+        with one owner by construction (an SQLite file under its lock)
+        returns 0. Raises `StoreError` if the store cannot.
+        """
+        ...
+
     def load(self, asset: str) -> AssetRecord | None:
         """The record of ``asset``, or None if it has none."""
         ...

@@ -14,12 +14,13 @@ import threading
 from collections.abc import Callable
 
 from gearwatch.server.store_file import StoreError, StoreFullError
+from gearwatch.server.store_postgres_fence import OwnershipLostError
 
 __all__ = ["REASONS", "StoreErrorLog"]
 
 log = logging.getLogger("gearwatch.server.ingest")
 
-REASONS = ("disk_full", "other")
+REASONS = ("disk_full", "ownership_lost", "other")
 """The ``reason`` label values of ``gearwatch_store_errors_total`` (all created at 0)."""
 
 
@@ -41,6 +42,16 @@ class StoreErrorLog:
 
     def failed(self, asset: str, exc: BaseException) -> str:
         """Note a failed commit of ``asset``; the reason it is counted under."""
+        if isinstance(exc, OwnershipLostError):
+            if self._count is not None:
+                self._count(exc.reason)
+            log.warning(
+                "asset %s: commit refused, ownership lost (another server or an operator took "
+                "the asset over): its stream ends and the asset is dropped here: %s",
+                asset,
+                exc,
+            )
+            return exc.reason
         reason = exc.reason if isinstance(exc, StoreFullError) else "other"
         with self._lock:
             first = self._failing is None

@@ -21,7 +21,7 @@ from gearwatch.server.store import SqliteStateStore
 from gearwatch.server.store_api import StateStore
 from gearwatch.server.store_file import StoreError
 
-__all__ = ["SCHEMES", "is_database_url", "open_store", "state_spec"]
+__all__ = ["SCHEMES", "describe_spec", "is_database_url", "open_store", "state_spec"]
 
 SCHEMES = ("postgresql://", "postgres://")
 """URL prefixes that select the PostgreSQL store (libpq's two spellings)."""
@@ -36,6 +36,23 @@ def is_database_url(spec: str | Path) -> bool:
     one of its slashes, so callers keep URLs as `str` (see `state_spec`).
     """
     return isinstance(spec, str) and spec.lower().startswith(SCHEMES)
+
+
+def describe_spec(spec: str | Path) -> str:
+    """``spec`` as logs and messages show it: a URL without its password, a path as it is.
+
+    >>> describe_spec("postgresql://gw:secret@db.plant/gearwatch")
+    'postgresql://gw@db.plant/gearwatch'
+    """
+    if not is_database_url(spec):
+        return str(spec)
+    try:
+        from gearwatch.server.store_postgres_schema import describe
+    except ImportError:  # no driver: strip what a URL's user part may hold after a colon
+        scheme, _, rest = str(spec).partition("://")
+        user, at, host = rest.rpartition("@")
+        return f"{scheme}://{user.split(':')[0]}{at}{host.split('?')[0]}"
+    return describe(str(spec))
 
 
 def state_spec(value: str | Path, base: Path) -> str | Path:
@@ -75,7 +92,7 @@ def open_store(spec: str | Path, *, exclusive: bool) -> StateStore:
         from gearwatch.server.store_postgres import PostgresStateStore
     except ImportError as exc:
         raise StoreError(
-            f"state {str(spec).split('@')[-1]}: a PostgreSQL store needs psycopg 3, which "
+            f"state {describe_spec(spec)}: a PostgreSQL store needs psycopg 3, which "
             f"is not installed ({exc}): {_INSTALL}"
         ) from None
     return PostgresStateStore(str(spec))

@@ -262,6 +262,8 @@ class StreamAdmission:
         self._live: set[str] = set()
         self._by_identity: dict[str, int] = {}
         """Assets each identity created or holds reserved."""
+        self._creators: dict[str, str] = {}
+        """The identity that created each asset here, so `forget` gives its count back."""
 
     def refused(self, reason: StreamRefusal, count: int = 1) -> None:
         """Count a refusal decided elsewhere (authentication, a bad Hello, no slot)."""
@@ -340,6 +342,31 @@ class StreamAdmission:
         with self._lock:
             self._reserved.discard(asset)
             self._existing.add(asset)  # the identity keeps counting it: it created it
+            if identity is not None:
+                self._creators[asset] = identity
+
+    def forget(self, asset: str) -> bool:
+        """Stop counting ``asset`` as existing here; whether it was (False while it streams).
+
+        On a shared store a replica holds an asset only while its stream is
+        open here (`gearwatch.server.ingest.Ingest.release`): without this,
+        every failover would leave the asset counted on each replica it ever
+        reached, and after enough of them the fleet would be refused
+        ``too_many_assets`` (and an identity ``identity_asset_limit``) on
+        every replica. The identity that created it gets its count back.
+        """
+        with self._lock:
+            if asset in self._live or asset not in self._existing:
+                return False
+            self._existing.discard(asset)
+            identity = self._creators.pop(asset, None)
+            if identity is not None:
+                left = self._by_identity.get(identity, 0) - 1
+                if left > 0:
+                    self._by_identity[identity] = left
+                else:
+                    self._by_identity.pop(identity, None)
+            return True
 
     def _release(self, assets: set[str], uncreated: set[str], identity: str | None) -> None:
         with self._lock:

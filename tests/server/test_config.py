@@ -277,3 +277,98 @@ def test_a_bad_detector_work_names_the_file_and_the_key(
     with pytest.raises(ConfigError, match=key) as info:
         load_server_config(path)
     assert str(info.value).startswith(str(path))
+
+
+# -- the state store: state.path (SQLite) or state.url (PostgreSQL) ----------------------
+
+_URL = "postgresql://gearwatch@db.plant.example:5433/gearwatch?sslmode=require"
+
+
+def test_state_url_selects_the_shared_database_kept_whole(tmp_path: Path) -> None:
+    config = load_server_config(_write(tmp_path, f"state: {{url: '{_URL}'}}\n"))
+    assert config.state.spec == _URL  # a str, every slash kept
+    assert config.state.shared
+    with pytest.raises(ConfigError, match="no state file path"):
+        _ = config.state.path
+
+
+def test_state_path_is_an_sqlite_file_and_neither_key_is_the_default(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    config = load_server_config(_write(tmp_path, "state: {path: s.sqlite}\n"))
+    assert config.state.spec == config.state.path == tmp_path / "s.sqlite"
+    assert not config.state.shared
+    assert config.state.audit_file == tmp_path / "s.sqlite.audit"  # beside it, as before
+    for text in ("state: {}\n", "grpc: {}\n"):  # neither key: the default file
+        config = load_server_config(_write(tmp_path, text))
+        assert config.state.spec == tmp_path / DEFAULT_STATE_FILE
+    monkeypatch.chdir(tmp_path)
+    assert load_server_config(None).state.spec == tmp_path / DEFAULT_STATE_FILE
+
+
+def test_state_path_and_url_together_are_an_error_naming_file_and_key(tmp_path: Path) -> None:
+    path = _write(tmp_path, f"state: {{path: s.sqlite, url: '{_URL}'}}\n")
+    with pytest.raises(ConfigError) as info:
+        load_server_config(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: state: both path and url given")
+
+
+@pytest.mark.parametrize(
+    ("text", "key", "expected"),
+    [
+        ("state: {url: /var/lib/gearwatch/state.sqlite}\n", "state.url", "postgresql://"),
+        ("state: {url: 5432}\n", "state.url", "postgresql://"),
+        ("state: {url: 'mysql://db/gw'}\n", "state.url", "postgresql://"),
+        (f"state: {{path: '{_URL}'}}\n", "state.path", "state.url"),
+        ("state: {audit_path: ''}\n", "state.audit_path", "file path"),
+    ],
+)
+def test_bad_state_values_name_file_and_key(
+    tmp_path: Path, text: str, key: str, expected: str
+) -> None:
+    path = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        load_server_config(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: {key}: ")
+    assert expected in message
+
+
+def test_the_audit_trail_of_a_database_is_the_replicas_own_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    config = load_server_config(_write(tmp_path, f"state: {{url: '{_URL}'}}\n"))
+    assert config.state.audit_file == tmp_path / "gearwatch-audit.sqlite"  # the working dir
+    text = f"state: {{url: '{_URL}', audit_path: trail/audit.sqlite}}\n"
+    config = load_server_config(_write(tmp_path, text))
+    assert config.state.audit_file == tmp_path / "trail" / "audit.sqlite"  # the file's folder
+
+
+@pytest.mark.parametrize("spelling", ["postgresql", "postgres", "POSTGRESQL"])
+def test_state_flag_with_a_url_overrides_either_key(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, spelling: str
+) -> None:
+    url = f"{spelling}://gw@/gearwatch?host=/var/run/postgresql"
+    monkeypatch.chdir(tmp_path)
+    for text in (
+        "state: {path: file.sqlite, audit_path: a.sqlite}\n",
+        f"state: {{url: '{_URL}'}}\n",
+    ):
+        config = load_server_config(_write(tmp_path, text), {"state": url})
+        assert config.state.spec == url and config.state.shared
+    # the file's audit_path is kept under the flag's store
+    assert load_server_config(
+        _write(tmp_path, "state: {path: file.sqlite, audit_path: a.sqlite}\n"), {"state": url}
+    ).state.audit_file == (tmp_path / "a.sqlite")
+    # and a path flag over a url key is an SQLite file again, relative to the cwd
+    config = load_server_config(_write(tmp_path, f"state: {{url: '{_URL}'}}\n"), {"state": "x.db"})
+    assert config.state.spec == tmp_path / "x.db" and not config.state.shared
+
+
+def test_the_state_is_named_without_its_password(tmp_path: Path) -> None:
+    url = "postgresql://gearwatch:s3cret@db.plant.example/gearwatch"
+    config = load_server_config(None, {"state": url})
+    assert "s3cret" not in config.state.where
+    assert config.state.where == "postgresql://gearwatch@db.plant.example/gearwatch"
