@@ -260,6 +260,18 @@ FILE_MUTATIONS: dict[str, tuple[Callable[[str], str], str, str]] = {
 }
 
 
+def _files_with_case(directory: Path, case: str) -> list[Path]:
+    """The unit-test files that hold ``case`` (all of them if none names it).
+
+    promtool runs every case of the files it is given; the one expected to
+    catch a mutation is enough, and each file more costs every mutation a
+    few seconds of CI.
+    """
+    files = promtool_tests(directory)
+    holding = [f for f in files if case in f.read_text(encoding="utf-8")]
+    return holding or files
+
+
 def _assert_caught(promtool: str, tmp_path: Path, text: str, name: str, case: str) -> None:
     """``text`` as the rules file must load, and fail the unit test ``case`` on alert ``name``."""
     shutil.copytree(PROMETHEUS_DIR, tmp_path, dirs_exist_ok=True)
@@ -267,7 +279,7 @@ def _assert_caught(promtool: str, tmp_path: Path, text: str, name: str, case: st
     mutated_file.write_text(text, encoding="utf-8")
     checked = run(promtool, "check", "rules", mutated_file)
     assert checked.returncode == 0, f"the mutation broke the file itself:\n{checked.stdout}"
-    tested = run(promtool, "test", "rules", *promtool_tests(tmp_path / "tests"))
+    tested = run(promtool, "test", "rules", *_files_with_case(tmp_path / "tests", case))
     output = tested.stdout + tested.stderr
     assert tested.returncode != 0, f"promtool unit tests still pass:\n{output}"
     assert f"alertname: {name}" in output, output
