@@ -25,24 +25,25 @@ from numpy.typing import NDArray
 
 from gearwatch.plugins.gear.signals import GearSignals
 
-__all__ = ["SET_INDICATORS", "indicator_set"]
+__all__ = ["SET_INDICATORS", "SET_INDICATOR_ORDER", "indicator_set"]
 
-SET_INDICATORS = frozenset(
-    {
-        "fm0",
-        "fm4",
-        "m6a",
-        "m8a",
-        "energy_ratio",
-        "sideband_level",
-        "tsa_rms",
-        "tsa_crest",
-        "tsa_kurtosis",
-        "residual_kurtosis",
-        "residual_m2",
-        "residual_m4",
-    }
+SET_INDICATOR_ORDER = (
+    "fm0",
+    "fm4",
+    "m6a",
+    "m8a",
+    "energy_ratio",
+    "sideband_level",
+    "tsa_rms",
+    "tsa_crest",
+    "tsa_kurtosis",
+    "residual_kurtosis",
+    "residual_m2",
+    "residual_m4",
 )
+"""The indicators `indicator_set` computes, in the order gear_health lists its values."""
+
+SET_INDICATORS = frozenset(SET_INDICATOR_ORDER)
 """The indicators `indicator_set` computes (all those of one `GearSignals` without a transform)."""
 
 _RESIDUAL, _DIFFERENCE, _TSA, _REGULAR = range(4)

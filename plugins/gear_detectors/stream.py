@@ -69,7 +69,11 @@ from gearwatch.plugins.gear import (
     envelope_about_mesh,
     gear_signals,
 )
-from gearwatch.plugins.gear.indicator_set import SET_INDICATORS, indicator_set
+from gearwatch.plugins.gear.indicator_set import (
+    SET_INDICATOR_ORDER,
+    SET_INDICATORS,
+    indicator_set,
+)
 from gearwatch.plugins.gear.tsa import (
     BlockAverager,
     computation_points,
@@ -89,23 +93,8 @@ __all__ = [
 NEED_TEETH = frozenset({"fm0", "energy_ratio", "sideband_level", "envelope_m2", "envelope_m4"})
 """Indicators that are defined only about the mesh order, so only with ``teeth``."""
 
-INDICATORS = (
-    "fm0",
-    "fm4",
-    "m6a",
-    "m8a",
-    "energy_ratio",
-    "sideband_level",
-    "tsa_rms",
-    "tsa_crest",
-    "tsa_kurtosis",
-    "residual_kurtosis",
-    "residual_m2",
-    "residual_m4",
-    "envelope_m2",
-    "envelope_m4",
-)
-"""Every value `IndicatorStream` can compute, in a fixed order."""
+INDICATORS = (*SET_INDICATOR_ORDER, "envelope_m2", "envelope_m4")
+"""Every value `IndicatorStream` can compute, in a fixed order: the stacked set, then the rest."""
 
 MAX_EVIDENCE_SAMPLES = 4096
 """Longest signal `IndicatorStream.evidence` gives; longer revolutions are reduced for display.
