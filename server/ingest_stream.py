@@ -289,15 +289,11 @@ class IngestServicer:
                 await context.write(await self._off_loop(self._batch, message.batch, stream))
                 if self._draining:
                     raise ShuttingDownError
-        except BaseException:
+        finally:
             if opening.done():
                 self._later(lease.release)
             else:  # cancelled while the sink opens the assets: release once it has
                 opening.add_done_callback(lambda opened: lease.release())
-            raise
-        # The agent ended the stream: its assets are free before it reads the status,
-        # so a reconnect right after it is never refused `asset_streaming`.
-        await self._off_loop(lease.release)
 
     async def _first_message(
         self, requests: AsyncIterator[ingest_pb2.AgentMessage], context: _Context

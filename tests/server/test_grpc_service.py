@@ -22,8 +22,6 @@ from gearwatch.server.health import ServedHealth
 from gearwatch.v1 import ingest_pb2, ingest_pb2_grpc
 
 TIMEOUT = 10.0
-CLOSE_WAIT = 2.0
-"""Seconds `RawStream.close` waits for the server to end a stream the test ended."""
 SPR = 8
 
 
@@ -122,8 +120,7 @@ class RawStream:
         self._in: queue.Queue[ingest_pb2.ServerMessage | grpc.RpcError | None] = queue.Queue()
         stub = ingest_pb2_grpc.IngestStub(self.channel)
         self.call = stub.Stream(iter(self._out.get, None), metadata=metadata, timeout=TIMEOUT)
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
+        threading.Thread(target=self._read, daemon=True).start()
 
     def _read(self) -> None:
         try:
@@ -161,15 +158,7 @@ class RawStream:
         return item
 
     def close(self) -> None:
-        """End the stream as an agent does, and wait (a little) for the server to end it too.
-
-        The server frees the stream's assets before it answers the end, so a
-        test that opens the next stream of the same asset right after is not
-        refused ``asset_streaming``; a server that does not answer (a hung
-        batch) is cut off after `CLOSE_WAIT`.
-        """
         self._out.put(None)
-        self._reader.join(CLOSE_WAIT)
         self.channel.close()
 
 
